@@ -1,0 +1,934 @@
+"""dmap.py: a reproducible implementation of DMAP and its baselines.
+
+DMAP: a Distributed Morphological Attention Policy for Learning to Locomote with a
+Changing Body (Chiappa, Marin Vargas, Mathis, NeurIPS 2022). One file, read top to bottom:
+constants and profiles -> morphology and environments -> history -> tables -> CLI.
+The specification this file implements is SPEC.md; `python dmap.py --help` lists the commands.
+"""
+from __future__ import annotations
+
+import contextlib
+import copy
+import hashlib
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import click
+import gymnasium as gym
+import numpy as np
+
+# =============================================================================================
+# 1. Constants and profiles
+# Owns every fixed number of the paper and SPEC.md; uses nothing else in this file.
+# =============================================================================================
+
+T = 30                                  # history length (transitions), paper Appendix A.2
+SIGMAS_TRAIN = (0.1, 0.3, 0.5)          # training perturbation levels of the paper
+SIGMAS_TEST = (0.1, 0.3, 0.5, 0.7)      # test perturbation levels (IID and OOD)
+TESTSET_SIZE = 100                      # fixed held-out bodies per (env, sigma)
+MAX_EPISODE_STEPS = 1000
+ROOT = Path(__file__).resolve().parent
+TESTSET_DIR = ROOT / "artifacts" / "testsets"
+# Test bodies come from this entropy; training seeds are small integers, so the streams differ.
+TESTSET_ENTROPY = 0x444D41505F54455354534554535F3230  # "DMAP_TESTSETS_20"
+MORPH_STREAM = 1  # spawn key of an env's morphology RNG, apart from the stock joint-noise RNG
+ARCHS = ("simple", "oracle", "tcn", "rma", "dmap", "dmap-ne")
+ARCH_LABELS = {"simple": "Simple", "oracle": "Oracle", "tcn": "TCN", "rma": "RMA", "dmap": "DMAP",
+               "dmap-ne": "DMAP-ne"}
+ENV_LABELS = {"ant": "Ant", "half_cheetah": "Half Cheetah", "walker": "Walker", "hopper": "Hopper"}
+# Budgets (SPEC §4); every value can be overridden by a flag of `train`.
+PROFILES = {
+    "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2},
+    "quick": {"env_steps": 200_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2},
+    "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2},
+}
+
+
+class DmapError(ValueError):
+    """Bad input or a corrupt file: the CLI prints the message as one line and exits 2."""
+
+
+# =============================================================================================
+# 2. Morphology and environments
+# Owns the perturbation groups, the perturbed MJCF, the gymnasium envs and the test sets.
+# Uses section 1 and the stock robots and rewards of pybullet_envs_gymnasium.
+# =============================================================================================
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """PyBullet's C code prints a banner on import and `argv[0]=` on connect: keep them off."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = os.dup(1), os.dup(2)
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 1)
+            os.dup2(null.fileno(), 2)
+        yield
+    finally:
+        for fd, copy_fd in zip((1, 2), saved):
+            os.dup2(copy_fd, fd)
+            os.close(copy_fd)
+
+
+with _quiet_stdout():
+    import pybullet  # noqa: E402  (kept beside the code that uses it)
+    import pybullet_data  # noqa: E402
+    import pybullet_envs_gymnasium  # noqa: E402,F401  (registers the stock *BulletEnv-v0 ids)
+    from pybullet_envs_gymnasium import gym_locomotion_envs as stock_envs  # noqa: E402
+    from pybullet_envs_gymnasium import robot_locomotors as stock_robots  # noqa: E402
+
+# Each parameter: (name, kind, geoms). "thickness" scales the capsule/sphere radius of the
+# geoms by (1+p); "length" scales each geom's segment by (1+p) about its body's joint, and
+# moves what hangs from the segment (child bodies, other geoms of the body) with it.
+# Order = the paper's Table "Perturbation parameters": thickness first, then length.
+MORPHOLOGY = {
+    "ant": (
+        ("torso_thickness", "thickness", ("torso_geom",)),
+        ("front_left_leg_thickness", "thickness", ("aux_1_geom", "left_leg_geom", "left_ankle_geom")),
+        ("front_right_leg_thickness", "thickness", ("aux_2_geom", "right_leg_geom", "right_ankle_geom")),
+        ("back_left_leg_thickness", "thickness", ("aux_3_geom", "back_leg_geom", "third_ankle_geom")),
+        ("back_right_leg_thickness", "thickness",
+         ("aux_4_geom", "rightback_leg_geom", "fourth_ankle_geom")),
+        ("front_left_leg_length", "length", ("left_leg_geom", "left_ankle_geom")),
+        ("front_right_leg_length", "length", ("right_leg_geom", "right_ankle_geom")),
+        ("back_left_leg_length", "length", ("back_leg_geom", "third_ankle_geom")),
+        ("back_right_leg_length", "length", ("rightback_leg_geom", "fourth_ankle_geom")),
+    ),
+    "half_cheetah": (
+        ("head_thickness", "thickness", ("head",)),
+        ("torso_thickness", "thickness", ("torso",)),
+        ("back_leg_thickness", "thickness", ("bthigh", "bshin", "bfoot")),
+        ("front_leg_thickness", "thickness", ("fthigh", "fshin", "ffoot")),
+        ("torso_length", "length", ("torso",)),
+        ("back_leg_length", "length", ("bthigh", "bshin", "bfoot")),
+        ("front_leg_length", "length", ("fthigh", "fshin", "ffoot")),
+    ),
+    "walker": (  # one parameter drives the left and the right limb alike
+        ("torso_thickness", "thickness", ("torso_geom",)),
+        ("leg_thickness", "thickness", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
+        ("foot_thickness", "thickness", ("foot_geom", "foot_left_geom")),
+        ("leg_length", "length", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
+        ("foot_length", "length", ("foot_geom", "foot_left_geom")),
+    ),
+    "hopper": (
+        ("torso_thickness", "thickness", ("torso_geom",)),
+        ("leg_thickness", "thickness", ("thigh_geom", "leg_geom")),
+        ("foot_thickness", "thickness", ("foot_geom",)),
+        ("leg_length", "length", ("thigh_geom", "leg_geom")),
+        ("foot_length", "length", ("foot_geom",)),
+    ),
+}
+MORPHOLOGY_NAMES = {env: tuple(name for name, _, _ in group) for env, group in MORPHOLOGY.items()}
+# HalfCheetah at sigma >= 0.5: very light limbs let the simulator "fly" (paper Appendix A.3).
+CHEETAH_LIMB_FLOOR, CHEETAH_CLIP_FROM_SIGMA = -0.3, 0.5
+CHEETAH_LIMBS = ("back_leg_thickness", "front_leg_thickness", "back_leg_length", "front_leg_length")
+LENGTH_FLOOR = 0.01  # p = -1 on a length leaves a 1 % stub: an amputated limb, a valid body
+
+ENV_NAMES = tuple(MORPHOLOGY)
+STOCK_IDS = {"ant": "AntBulletEnv-v0", "half_cheetah": "HalfCheetahBulletEnv-v0",
+             "walker": "Walker2DBulletEnv-v0", "hopper": "HopperBulletEnv-v0"}
+GYM_IDS = {"ant": "dmap/AntMorph-v0", "half_cheetah": "dmap/HalfCheetahMorph-v0",
+           "walker": "dmap/WalkerMorph-v0", "hopper": "dmap/HopperMorph-v0"}
+# Observation and action channel names, in vector order (paper Table "State and action
+# components"); the attention heatmaps label K's rows and columns with them.
+_BASE_STATE = ("elevation", "sin_alpha", "cos_alpha", "v_x", "v_y", "v_z", "roll", "pitch")
+
+
+def _joint_channels(joints):
+    return tuple(f"{j}_{q}" for j in joints for q in ("angle", "velocity"))
+
+
+STATE_NAMES = {
+    "ant": _BASE_STATE + _joint_channels(("front_left_hip", "front_left_ankle", "front_right_hip",
+                                          "front_right_ankle", "back_left_hip", "back_left_ankle",
+                                          "back_right_hip", "back_right_ankle"))
+    + ("front_left_foot_contact", "front_right_foot_contact", "back_left_foot_contact",
+       "back_right_foot_contact"),
+    "half_cheetah": _BASE_STATE + _joint_channels(("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"))
+    + tuple(f"{part}_contact" for part in ("ffoot", "fshin", "fthigh", "bfoot", "bshin", "bthigh")),
+    "walker": _BASE_STATE + _joint_channels(("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"))
+    + ("foot_contact", "foot_left_contact"),
+    "hopper": _BASE_STATE + _joint_channels(("thigh", "leg", "foot")) + ("foot_contact",),
+}
+ACTION_NAMES = {
+    "ant": ("front_left_hip", "front_left_ankle", "front_right_hip", "front_right_ankle",
+            "back_left_hip", "back_left_ankle", "back_right_hip", "back_right_ankle"),
+    "half_cheetah": ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"),
+    "walker": ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"),
+    "hopper": ("thigh", "leg", "foot"),
+}
+
+
+def check_env_name(env_name):
+    if env_name not in MORPHOLOGY:
+        raise DmapError(f"unknown env {env_name!r}: choose one of {', '.join(ENV_NAMES)}")
+    return env_name
+
+
+def check_sigma(sigma):
+    if not (isinstance(sigma, (int, float)) and 0.0 <= float(sigma) < 1.0):
+        raise DmapError(f"sigma must lie in [0, 1), got {sigma!r}")
+    return float(sigma)
+
+
+def check_morphology(env_name, p):
+    """A morphology vector for `env_name`: the right length, finite, |p| <= 1, radii > 0."""
+    names = MORPHOLOGY_NAMES[env_name]
+    p = np.asarray(p, dtype=np.float64)
+    if p.shape != (len(names),):
+        raise DmapError(f"{env_name} morphology needs {len(names)} values ({', '.join(names)}), "
+                        f"got shape {p.shape}")
+    if not np.all(np.isfinite(p)) or np.any(np.abs(p) > 1.0):
+        raise DmapError(f"{env_name} morphology values must be finite and in [-1, 1], got {p.tolist()}")
+    thick = np.array([kind == "thickness" for _, kind, _ in MORPHOLOGY[env_name]])
+    if np.any(p[thick] <= -1.0):
+        raise DmapError(f"{env_name} thickness must stay > -1 (a radius of zero is no body), "
+                        f"got {p.tolist()}")
+    return p
+
+
+def sample_morphology(env_name, sigma, rng, n=None):
+    """Uniform in [-sigma, sigma] per parameter; HalfCheetah limbs clipped at -0.3 for sigma >= 0.5."""
+    size = len(MORPHOLOGY_NAMES[env_name]) if n is None else (n, len(MORPHOLOGY_NAMES[env_name]))
+    p = rng.uniform(-sigma, sigma, size=size)
+    if env_name == "half_cheetah" and sigma >= CHEETAH_CLIP_FROM_SIGMA:
+        limbs = [MORPHOLOGY_NAMES[env_name].index(name) for name in CHEETAH_LIMBS]
+        p[..., limbs] = np.maximum(p[..., limbs], CHEETAH_LIMB_FLOOR)
+    return p
+
+
+# --- The perturbed MJCF --------------------------------------------------------------------
+# Geometry works on the stock XML at zero joint angles. Hopper and Walker use global
+# coordinates (every point absolute); Ant and HalfCheetah local ones (relative to the body).
+
+def _vec(text):
+    return np.array([float(x) for x in text.split()])
+
+
+def _fmt(v):
+    return " ".join(repr(float(x)) for x in v)
+
+
+def _rotate(v, axisangle, degrees):
+    """Rodrigues' rotation of v about axisangle = (axis, angle)."""
+    axis, angle = axisangle[:3] / np.linalg.norm(axisangle[:3]), axisangle[3]
+    angle = math.radians(angle) if degrees else angle
+    return (v * math.cos(angle) + np.cross(axis, v) * math.sin(angle)
+            + axis * np.dot(axis, v) * (1 - math.cos(angle)))
+
+
+def _segment(geom, degrees):
+    """The two end points of a capsule (fromto, or pos + axisangle + half-length)."""
+    if "fromto" in geom.attrib:
+        v = _vec(geom.get("fromto"))
+        return v[:3], v[3:]
+    pos, half = _vec(geom.get("pos", "0 0 0")), _vec(geom.get("size"))[1]
+    axis = _rotate(np.array([0.0, 0.0, half]), _vec(geom.get("axisangle", "0 0 1 0")), degrees)
+    return pos - axis, pos + axis
+
+
+def _body_origin(body, is_global):
+    """The point a segment scales about: its body's (first real) joint, or the body frame."""
+    if not is_global:
+        return np.zeros(3)
+    joints = [j for j in body.findall("joint") if not j.get("name", "").startswith("ignore")]
+    return _vec(joints[0].get("pos")) if joints else np.zeros(3)
+
+
+def _closest_on_segment(c, a, b):
+    ab = b - a
+    t = np.clip(np.dot(c - a, ab) / np.dot(ab, ab), 0.0, 1.0)
+    return a + t * ab
+
+
+def _translate(elem, d, is_global):
+    """Move a child body (with all it carries) or a geom by d."""
+    if not is_global:
+        if "fromto" in elem.attrib:
+            v = _vec(elem.get("fromto"))
+            elem.set("fromto", _fmt(np.concatenate([v[:3] + d, v[3:] + d])))
+        else:
+            elem.set("pos", _fmt(_vec(elem.get("pos", "0 0 0")) + d))
+        return
+    for e in elem.iter():
+        if "fromto" in e.attrib:
+            v = _vec(e.get("fromto"))
+            e.set("fromto", _fmt(np.concatenate([v[:3] + d, v[3:] + d])))
+        elif "pos" in e.attrib and e.tag in ("geom", "joint", "body"):
+            e.set("pos", _fmt(_vec(e.get("pos")) + d))
+
+
+def _attach_point(elem, is_global):
+    if elem.tag == "geom":
+        return _vec(elem.get("pos", "0 0 0"))
+    if is_global:
+        return _vec(elem.find("joint").get("pos"))
+    return _vec(elem.get("pos", "0 0 0"))
+
+
+def _scale_length(body, geom, s, is_global, degrees):
+    """Scale geom's segment by s about the body's joint; what hangs from it moves with it."""
+    o = _body_origin(body, is_global)
+    a, b = _segment(geom, degrees)
+    hanging = [c for c in body if c.tag == "body"] + [g for g in body.findall("geom") if g is not geom]
+    moves = [(c, (s - 1.0) * (_closest_on_segment(_attach_point(c, is_global), a, b) - o))
+             for c in hanging]
+    if "fromto" in geom.attrib:
+        geom.set("fromto", _fmt(np.concatenate([o + s * (a - o), o + s * (b - o)])))
+    else:
+        size = _vec(geom.get("size"))
+        geom.set("pos", _fmt(o + s * (_vec(geom.get("pos", "0 0 0")) - o)))
+        geom.set("size", _fmt([size[0], size[1] * s]))
+    for c, d in moves:
+        _translate(c, d, is_global)
+
+
+def _lowest_point(root, is_global, degrees):
+    """Lowest z of the body at zero joint angles (capsule/sphere surfaces)."""
+    lowest = np.inf
+
+    def walk(body, offset):
+        nonlocal lowest
+        offset = offset if is_global else offset + _vec(body.get("pos", "0 0 0"))
+        for g in body.findall("geom"):
+            r = _vec(g.get("size"))[0]
+            if g.get("type") == "sphere":
+                z = [(offset + _vec(g.get("pos", "0 0 0")))[2]]
+            else:
+                z = [(offset + e)[2] for e in _segment(g, degrees)]
+            lowest = min(lowest, min(z) - r)
+        for child in body.findall("body"):
+            walk(child, offset)
+
+    walk(root, np.zeros(3))
+    return lowest
+
+
+_STOCK_XML = {}
+
+
+def _stock_tree(env_name):
+    if env_name not in _STOCK_XML:
+        path = Path(pybullet_data.getDataPath()) / "mjcf" / STOCK_ROBOTS[env_name][1]
+        _STOCK_XML[env_name] = ET.parse(path)
+    return _STOCK_XML[env_name]
+
+
+def perturbed_mjcf(env_name, p):
+    """The stock MJCF of env_name with morphology p applied: (XML text, vertical lift).
+
+    The body is then moved vertically so that its lowest point sits where the stock body's
+    does: raised by leg lengthening (SPEC §2: no body starts inside the floor) and, beyond the
+    SPEC, lowered by shortening, so a short-legged body starts standing rather than falling,
+    and "0.64 x its initial z" is measured on the body's own standing height.
+    """
+    p = check_morphology(env_name, p)
+    tree = copy.deepcopy(_stock_tree(env_name))
+    compiler = tree.getroot().find("compiler")
+    is_global = compiler.get("coordinate") == "global"
+    degrees = compiler.get("angle", "degree") == "degree"
+    world = tree.getroot().find("worldbody")
+    root = world.find("body")
+    parent = {c: b for b in world.iter("body") for c in b}
+    geoms = {g.get("name"): g for g in world.iter("geom")}
+    stock_lowest = _lowest_point(root, is_global, degrees)
+    for (_, kind, names), value in zip(MORPHOLOGY[env_name], p):
+        for name in names:
+            g = geoms[name]
+            if kind == "thickness":
+                size = _vec(g.get("size"))
+                size[0] *= 1.0 + value
+                g.set("size", _fmt(size))
+            else:
+                _scale_length(parent[g], g, max(1.0 + value, LENGTH_FLOOR), is_global, degrees)
+    lift = np.array([0.0, 0.0, stock_lowest - _lowest_point(root, is_global, degrees)])
+    if lift[2] != 0.0:
+        _translate(root, lift, is_global)
+    return ET.tostring(tree.getroot(), encoding="unicode"), float(lift[2])
+
+
+@contextlib.contextmanager
+def _mjcf_file(text):
+    """PyBullet loads MJCF from a path only: a private temp file, removed once loaded."""
+    fd, path = tempfile.mkstemp(suffix=".xml", prefix="dmap_body_",
+                                dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        yield path
+    finally:
+        os.unlink(path)
+
+
+# --- Robots and envs --------------------------------------------------------------------------
+# The stock robot loads its MJCF once; ours loads the perturbed one at every reset by pointing
+# the stock loader at a fresh file (os.path.join keeps an absolute path as it is).
+
+class MorphRobot:
+    """Mixin over a stock robot: `xml` is the body to load at the next reset."""
+    xml = None
+    walker_termination = False
+
+    def __init__(self):
+        super().__init__()
+        self.torso_name = self.robot_name
+
+    def reset(self, bullet_client):
+        for body in self.objects:
+            bullet_client.removeBody(body)
+        # The env's addToScene(floor) renamed the robot after the floor: undo it, or the
+        # torso is not found in the new body.
+        self.robot_body, self.doneLoading, self.robot_name = None, 0, self.torso_name
+        with _mjcf_file(self.xml) as path:
+            self.model_xml = path
+            return super().reset(bullet_client)
+
+    def alive_bonus(self, z, pitch):
+        # Walker and Hopper: end when the torso falls below 0.64 x its start height (0.8 for
+        # the stock body, the stock rule) or pitches past 1 rad (SPEC §2, ref).
+        if self.walker_termination:
+            return +1 if z > 0.64 * self.initial_z and abs(pitch) < 1.0 else -1
+        return super().alive_bonus(z, pitch)
+
+
+class AntMorphRobot(MorphRobot, stock_robots.Ant):
+    pass
+
+
+class HalfCheetahMorphRobot(MorphRobot, stock_robots.HalfCheetah):
+    pass
+
+
+class WalkerMorphRobot(MorphRobot, stock_robots.Walker2D):
+    walker_termination = True
+
+
+class HopperMorphRobot(MorphRobot, stock_robots.Hopper):
+    walker_termination = True
+
+
+STOCK_ROBOTS = {"ant": (AntMorphRobot, "ant.xml"), "half_cheetah": (HalfCheetahMorphRobot, "half_cheetah.xml"),
+                "walker": (WalkerMorphRobot, "walker2d.xml"), "hopper": (HopperMorphRobot, "hopper.xml")}
+
+
+class MorphEnv:
+    """Mixin over a stock PyBullet locomotion env: a new body, sampled or given, per episode.
+
+    reset(seed, options={"morphology": p}) sets a body; without it p ~ U[-sigma, sigma].
+    info["morphology"] holds the applied p (order: MORPHOLOGY_NAMES[env_name]).
+    """
+    env_name = None
+    # Headless by design (DIRECT client); rgb_array renders on PyBullet's CPU renderer.
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 60}
+
+    def __init__(self, sigma=0.1, render_mode=None):
+        self.sigma = check_sigma(sigma)
+        super().__init__(render_mode=render_mode)
+        self.robot = STOCK_ROBOTS[self.env_name][0]()
+        self.robot.np_random = self.np_random
+        self.morphology = np.zeros(len(MORPHOLOGY_NAMES[self.env_name]))
+        self._morph_rng, self._lift = None, 0.0
+
+    def reset(self, *, seed=None, options=None):
+        if seed is not None or self._morph_rng is None:
+            # A stream apart from the stock joint noise, so p = 0 replays the stock env exactly.
+            self._morph_rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(MORPH_STREAM,)))
+        if options and options.get("morphology") is not None:
+            p = check_morphology(self.env_name, options["morphology"])
+        else:
+            p = sample_morphology(self.env_name, self.sigma, self._morph_rng)
+        self.robot.xml, self._lift = perturbed_mjcf(self.env_name, p)
+        self.stateId = -1  # the stock reset would restore a snapshot of the previous body
+        with _quiet_stdout() if self.physicsClientId < 0 else contextlib.nullcontext():
+            obs, info = super().reset(seed=seed, options=options)
+        self._p.removeState(self.stateId)
+        self.stateId = -1
+        self.morphology = p
+        return obs, {"morphology": p.copy()}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = super().step(action)
+        info["morphology"] = self.morphology.copy()
+        return obs, reward, terminated, truncated, info
+
+    def set_morphology(self, p):
+        """Switch to body p mid-episode: joint states and the base pose carry over."""
+        p = check_morphology(self.env_name, p)
+        robot, client = self.robot, self._p
+        body = robot.objects[0]
+        moving = [j for j in range(client.getNumJoints(body))
+                  if client.getJointInfo(body, j)[2] != pybullet.JOINT_FIXED]
+        joints = [(j, *client.getJointState(body, j)[:2]) for j in moving]
+        base = client.getBasePositionAndOrientation(body), client.getBaseVelocity(body)
+        start_z = robot.initial_z - self._lift
+        robot.xml, self._lift = perturbed_mjcf(self.env_name, p)
+        robot.reset(client)  # the stock reset: load, power coefficients, feet, new joint noise
+        body = robot.objects[0]
+        for j, q, qd in joints:
+            client.resetJointState(body, j, q, qd)
+        client.resetBasePositionAndOrientation(body, *base[0])
+        client.resetBaseVelocity(body, *base[1])
+        robot.initial_z = start_z + self._lift
+        self.parts, self.jdict, self.ordered_joints, self.robot_body = robot.addToScene(
+            client, self.stadium_scene.ground_plane_mjcf)
+        robot.calc_state()
+        self.potential = robot.calc_potential()  # no reward for the jump of the body's centre
+        self.morphology = p
+        return robot.calc_state().astype(np.float32)
+
+
+
+class AntMorphEnv(MorphEnv, stock_envs.AntBulletEnv):
+    env_name = "ant"
+
+
+class HalfCheetahMorphEnv(MorphEnv, stock_envs.HalfCheetahBulletEnv):
+    env_name = "half_cheetah"
+
+
+class WalkerMorphEnv(MorphEnv, stock_envs.Walker2DBulletEnv):
+    env_name = "walker"
+
+
+class HopperMorphEnv(MorphEnv, stock_envs.HopperBulletEnv):
+    env_name = "hopper"
+
+
+ENV_CLASSES = {"ant": AntMorphEnv, "half_cheetah": HalfCheetahMorphEnv,
+               "walker": WalkerMorphEnv, "hopper": HopperMorphEnv}
+for _name, _cls in ENV_CLASSES.items():
+    if GYM_IDS[_name] not in gym.registry:
+        gym.register(GYM_IDS[_name], entry_point=_cls, max_episode_steps=MAX_EPISODE_STEPS,
+                     kwargs={"sigma": 0.1})
+
+
+def make_env(env_name, sigma=0.1, history=True):
+    """The registered env (1000-step limit), wrapped to give (s_t, a_{t-1}, H(t)) if history."""
+    env = gym.make(GYM_IDS[check_env_name(env_name)], sigma=check_sigma(sigma))
+    return HistoryWrapper(env) if history else env
+
+
+# --- Fixed test sets ---------------------------------------------------------------------------
+
+def write_atomic(path, data):
+    """Write bytes or text to path via a temp file + rename: a crash leaves the old file or none."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def testset_path(env_name, sigma):
+    return TESTSET_DIR / f"{env_name}_sigma{sigma}.json"
+
+
+def _testset_checksum(env_name, sigma, names, bodies):
+    content = json.dumps({"env": env_name, "sigma": sigma, "parameter_names": list(names),
+                          "bodies": bodies}, sort_keys=True)
+    return hashlib.sha256(content.encode()).hexdigest()
+
+
+def make_testset(env_name, sigma):
+    """100 bodies from a stream keyed by (env, sigma) under TESTSET_ENTROPY (no training seed)."""
+    key = (ENV_NAMES.index(env_name), SIGMAS_TEST.index(sigma))
+    rng = np.random.default_rng(np.random.SeedSequence(TESTSET_ENTROPY, spawn_key=key))
+    bodies = np.round(sample_morphology(env_name, sigma, rng, n=TESTSET_SIZE), 6).tolist()
+    names = MORPHOLOGY_NAMES[env_name]
+    lines = ",\n".join("    " + json.dumps(b) for b in bodies)
+    header = {"env": env_name, "sigma": sigma, "parameter_names": list(names),
+              "generator": f"numpy PCG64(SeedSequence({TESTSET_ENTROPY:#x}, spawn_key={key})), "
+                           "sample_morphology, rounded to 6 decimals",
+              "sha256": _testset_checksum(env_name, sigma, names, bodies)}
+    text = json.dumps(header, indent=2)[:-2] + ',\n  "bodies": [\n' + lines + "\n  ]\n}\n"
+    return text
+
+
+def write_testsets(force=False):
+    """Generate every test set; refuses to replace existing files unless force."""
+    paths = {(e, s): testset_path(e, s) for e in ENV_NAMES for s in SIGMAS_TEST}
+    existing = [str(p.relative_to(ROOT)) for p in paths.values() if p.exists()]
+    if existing and not force:
+        raise DmapError(f"{len(existing)} test set files exist (e.g. {existing[0]}); they are fixed "
+                        "for every result: pass --force to regenerate them anyway")
+    for (e, s), path in paths.items():
+        write_atomic(path, make_testset(e, s))
+    return list(paths.values())
+
+
+def load_testset(env_name, sigma):
+    """The (100, n_params) test bodies and their checksum; a missing or edited file is an error."""
+    path = testset_path(check_env_name(env_name), sigma)
+    if not path.exists():
+        raise DmapError(f"test set {path.relative_to(ROOT)} is missing: restore it with "
+                        f"`git checkout -- artifacts/testsets` (regenerating changes every result)")
+    try:
+        data = json.loads(path.read_text())
+        names, bodies = tuple(data["parameter_names"]), data["bodies"]
+        ok = (data["env"] == env_name and data["sigma"] == sigma and names == MORPHOLOGY_NAMES[env_name]
+              and data["sha256"] == _testset_checksum(env_name, sigma, names, bodies))
+    except (ValueError, KeyError, TypeError):
+        ok = False
+    if not ok:
+        raise DmapError(f"test set {path.relative_to(ROOT)} was edited or is corrupt (checksum "
+                        f"mismatch): restore it with `git checkout -- artifacts/testsets`")
+    return np.array(bodies, dtype=np.float64), data["sha256"]
+
+
+# =============================================================================================
+# 3. History
+# Owns H(t), the last T (state, action) pairs that TCN, RMA and DMAP read. Uses section 1.
+# =============================================================================================
+
+class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Observation {"state": s_t, "prev_action": a_{t-1}, "history": H(t)}.
+
+    H(t) has shape (C, T) with C = N_S + N_A: row i is channel i (states, then actions),
+    column T-1 the newest pair (s_{t-1}, a_{t-1}); before the episode start it is zero.
+    """
+
+    def __init__(self, env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        n_s, n_a = env.observation_space.shape[0], env.action_space.shape[0]
+        self.n_s = n_s
+        self.observation_space = gym.spaces.Dict({
+            "state": env.observation_space,
+            "prev_action": gym.spaces.Box(-1.0, 1.0, (n_a,), np.float32),
+            "history": gym.spaces.Box(-np.inf, np.inf, (n_s + n_a, T), np.float32),
+        })
+        self._history = np.zeros((n_s + n_a, T), np.float32)
+        self._state = self._prev = None
+
+    def _obs(self):
+        return {"state": self._state.copy(), "prev_action": self._prev.copy(), "history": self._history.copy()}
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._history[:] = 0.0
+        self._state, self._prev = obs, np.zeros(self.action_space.shape, np.float32)
+        return self._obs(), info
+
+    def step(self, action):
+        action = np.asarray(action, np.float32)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._history[:, :-1] = self._history[:, 1:]
+        self._history[:self.n_s, -1] = self._state
+        self._history[self.n_s:, -1] = action
+        self._state, self._prev = obs, action
+        return self._obs(), reward, terminated, truncated, info
+
+
+# =============================================================================================
+# 7. Evaluation and statistics
+# Owns the artifact layout, the eval files and mean +- SEM / paired t-test over them.
+# Uses sections 1-2 (test set checksums).
+# =============================================================================================
+
+def cell_dir(root, env_name, arch, sigma, seed):
+    return Path(root) / env_name / arch / f"sigma{sigma}" / f"seed{seed}"
+
+
+def eval_path(root, env_name, arch, sigma, seed, test_sigma):
+    return cell_dir(root, env_name, arch, sigma, seed) / f"eval_sigma{test_sigma}.json"
+
+
+def load_eval(path, env_name, test_sigma):
+    """Per-body returns of one eval file, refused when its test set is no longer ours."""
+    try:
+        data = json.loads(Path(path).read_text())
+        returns = np.asarray(data["returns"], dtype=np.float64)
+        stored = data["testset_sha256"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise DmapError(f"{path} is corrupt ({e}): delete it and re-run `python dmap.py eval`") from None
+    if stored != load_testset(env_name, test_sigma)[1]:
+        raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
+                        "and re-run `python dmap.py eval`")
+    return returns
+
+
+def cell_results(root, env_name, arch, sigma, seeds, test_sigma):
+    """{seed: per-body returns} for the seeds whose eval file exists."""
+    found = {}
+    for seed in seeds:
+        path = eval_path(root, env_name, arch, sigma, seed, test_sigma)
+        if path.exists():
+            found[seed] = load_eval(path, env_name, test_sigma)
+    return found
+
+
+def mean_sem(per_seed):
+    """Mean +- SEM over every (seed, body) episode."""
+    x = np.concatenate(list(per_seed.values()))
+    return float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
+
+
+def paired_p(per_seed_a, per_seed_b):
+    """Paired t-test across test bodies on per-body means over seeds (SPEC §6)."""
+    from scipy.stats import ttest_rel
+    seeds = sorted(set(per_seed_a) & set(per_seed_b))
+    if not seeds:
+        return float("nan")
+    a = np.mean([per_seed_a[s] for s in seeds], axis=0)
+    b = np.mean([per_seed_b[s] for s in seeds], axis=0)
+    return float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
+
+
+# =============================================================================================
+# 8. Tables and figures
+# Owns every table of the paper (rows, columns, captions) and its Markdown / LaTeX / CSV text.
+# Uses section 7 for the numbers; a cell without results is shown missing, never invented.
+# =============================================================================================
+
+P_BOLD = 1e-3
+MISSING = "—"
+PAIR_TABLES = {  # label: (archs compared, caption)
+    "tab:oracle_adapt": (("rma", "oracle"), "IID performance of RMA and Oracle, mean episode reward ± SEM."),
+    "tab:dmap_ablation": (("dmap", "dmap-ne"), "IID performance of DMAP and non-encoding/ablated (ne) DMAP, "
+                                               "mean episode reward ± SEM."),
+    "tab:simple_oracle": (("simple", "oracle"), "IID performance of Simple and Oracle, mean episode reward "
+                                                "± SEM on the 100 held-out test bodies."),
+    "tab:tcn_dmap_iid": (("tcn", "dmap"), "IID performance of TCN and DMAP, mean episode reward ± SEM."),
+}
+ALL_ARCH_ORDER = ("rma", "dmap", "dmap-ne", "tcn", "oracle", "simple")  # column order of the paper
+GRID_TABLES = {  # label: (train sigma or None for IID, caption)
+    "tab:iid_performance": (None, "IID performance (train σ = test σ) for all architectures, environments "
+                                  "and perturbation intensities, as mean ± SEM."),
+    "tab:ood_sigma_01": (0.1, "OOD performance for all architectures (train σ 0.1), as mean ± SEM."),
+    "tab:ood_sigma_03": (0.3, "OOD performance for all architectures (train σ 0.3), as mean ± SEM."),
+    "tab:ood_sigma_05": (0.5, "OOD performance for all architectures (train σ 0.5), as mean ± SEM."),
+}
+TABLES = tuple(PAIR_TABLES) + tuple(GRID_TABLES)
+FORMATS = ("md", "tex", "csv")
+
+
+def _cell(results, n_seeds):
+    """(text, mean-or-None) of one table cell; fewer seeds than asked are said in the text."""
+    if not results:
+        return MISSING
+    mean, sem = mean_sem(results)
+    text = f"{mean:.0f} ± {sem:.0f}"
+    return text if len(results) == n_seeds else f"{text} ({len(results)}/{n_seeds} seeds)"
+
+
+def build_table(label, root, envs, sigmas, seeds, profile):
+    """A table as {"label", "caption", "header", "rows"}; rows hold (text, bold) cells."""
+    seeds = list(seeds)
+    caption_tail = f" Profile `{profile}`, {len(seeds)} seed(s) per cell; bold: paired t-test p < {P_BOLD:g}."
+    if label in PAIR_TABLES:
+        archs, caption = PAIR_TABLES[label]
+        header = ["σ"] + [f"{ENV_LABELS[e]} {ARCH_LABELS[a]}" for e in envs for a in archs]
+        rows = []
+        for sigma in sigmas:
+            row = [(f"σ = {sigma}", False)]
+            for e in envs:
+                res = [cell_results(root, e, a, sigma, seeds, sigma) for a in archs]
+                p = paired_p(*res) if all(res) else float("nan")
+                means = [mean_sem(r)[0] if r else None for r in res]
+                best = int(np.argmax(means)) if all(m is not None for m in means) else -1
+                row += [(_cell(r, len(seeds)), p < P_BOLD and i == best) for i, r in enumerate(res)]
+            rows.append(row)
+        return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
+    train_sigma, caption = GRID_TABLES[label]
+    header = ["Env σ"] + [ARCH_LABELS[a] for a in ALL_ARCH_ORDER]
+    rows = []
+    for e in envs:
+        for sigma in (sigmas if train_sigma is None else SIGMAS_TEST):
+            trained = sigma if train_sigma is None else train_sigma
+            rows.append([(f"{ENV_LABELS[e]} σ={sigma}", False)] + [
+                (_cell(cell_results(root, e, a, trained, seeds, sigma), len(seeds)), False)
+                for a in ALL_ARCH_ORDER])
+    return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
+
+
+def render_table(table, fmt):
+    header, rows = table["header"], table["rows"]
+    if fmt == "md":
+        def md(text, bold):
+            return f"**{text}**" if bold else text
+        lines = [f"**{table['label']}**: {table['caption']}", "",
+                 "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+        lines += ["| " + " | ".join(md(*c) for c in row) + " |" for row in rows]
+        return "\n".join(lines) + "\n"
+    if fmt == "tex":
+        def tex(text, bold):
+            text = text.replace("±", r"\pm").replace("σ", r"\sigma").replace(MISSING, "--")
+            return f"$\\mathbf{{{text}}}$" if bold else f"${text}$"
+        caption = table["caption"].replace("σ", r"$\sigma$")
+        lines = [r"\begin{table}[ht!]", f"  \\caption{{{caption}}}",
+                 f"  \\label{{{table['label']}}}", r"  \centering",
+                 f"  \\begin{{tabular}}{{l{'r' * (len(header) - 1)}}}", r"  \toprule",
+                 "  " + " & ".join(h.replace("σ", r"$\sigma$") for h in header) + r" \\", r"  \midrule"]
+        lines += ["  " + " & ".join(tex(*c) for c in row) + r" \\" for row in rows]
+        lines += [r"  \bottomrule", r"  \end{tabular}", r"\end{table}"]
+        return "\n".join(lines) + "\n"
+    if fmt == "csv":
+        import csv
+        import io
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(header + ["bold"])
+        for row in rows:
+            writer.writerow([c[0] for c in row] + [";".join(h for h, c in zip(header, row) if c[1])])
+        return buf.getvalue()
+    raise DmapError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
+
+
+def bench_env(steps=3000, block=500):
+    """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
+    lines = []
+    for name in ENV_NAMES:
+        ours, stock = make_env(name, sigma=0.1), gym.make(STOCK_IDS[name])
+        acts = np.random.default_rng(0).uniform(-1, 1, (steps, ours.action_space.shape[0])).astype(np.float32)
+        clock = {"ours": [0.0, 0], "stock": [0.0, 0]}   # step seconds, steps
+        resets = {"ours": [], "stock": []}
+        for env, key in ((ours, "ours"), (stock, "stock")):
+            env.reset(seed=0)
+        for start in range(0, steps, block):   # alternate blocks: both see the same machine noise
+            for env, key in ((ours, "ours"), (stock, "stock")):
+                for a in acts[start:start + block]:
+                    t0 = time.perf_counter()
+                    _, _, term, trunc, _ = env.step(a)
+                    clock[key][0] += time.perf_counter() - t0
+                    clock[key][1] += 1
+                    if term or trunc:
+                        t0 = time.perf_counter()
+                        env.reset()
+                        resets[key].append(time.perf_counter() - t0)
+        rate = {k: n / s for k, (s, n) in clock.items()}
+        ms = {k: 1e3 * float(np.mean(v)) if v else float("nan") for k, v in resets.items()}
+        lines.append(f"env {name:12s} ours {rate['ours']:7.0f} steps/s  stock {rate['stock']:7.0f} steps/s  "
+                     f"ratio {rate['ours'] / rate['stock']:.2f} (target >= 0.85)  "
+                     f"reset {ms['ours']:.1f} ms (stock {ms['stock']:.1f} ms, target <= 10 ms, "
+                     f"{len(resets['ours'])} resets)")
+        ours.close()
+        stock.close()
+    return lines
+
+
+# =============================================================================================
+# 9. Command line
+# Owns the click commands; each one validates its input, then calls the sections above.
+# =============================================================================================
+
+class Cli(click.Group):
+    """Bad input (DmapError) becomes one line `Error: ...` and exit code 1, never a traceback."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except DmapError as e:
+            raise click.ClickException(str(e)) from None
+
+
+def _list(text, cast, allowed=None, what="value"):
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    out = []
+    for x in items:
+        if cast is int and "-" in x:
+            lo, hi = x.split("-", 1)
+            out += list(range(int(lo), int(hi) + 1))
+            continue
+        try:
+            v = cast(x)
+        except ValueError:
+            raise DmapError(f"bad {what} {x!r}") from None
+        if allowed is not None and v not in allowed:
+            raise DmapError(f"unknown {what} {x!r}: choose from {', '.join(map(str, allowed))}")
+        out.append(v)
+    if not out:
+        raise DmapError(f"empty list of {what}s")
+    return out
+
+
+ARTIFACTS_OPTION = click.option("--artifacts", type=click.Path(file_okay=False), show_default=True,
+                                default=lambda: os.environ.get("DMAP_ARTIFACTS", str(ROOT / "artifacts")),
+                                help="Root of the cached cells (a directory every worker sees).")
+
+
+@click.group(cls=Cli, context_settings={"help_option_names": ["-h", "--help"],
+                                                "max_content_width": 100, "terminal_width": 100})
+def cli():
+    """DMAP (NeurIPS 2022) and its baselines on morphology-perturbed PyBullet bodies."""
+
+
+@cli.command()
+@click.option("--force", is_flag=True, help="Overwrite existing test sets (changes every result).")
+def testsets(force):
+    """Generate the fixed held-out test bodies (refuses to overwrite).
+
+    Example: python dmap.py testsets --force
+    """
+    for path in write_testsets(force=force):
+        click.echo(f"wrote {path.relative_to(ROOT)}")
+
+
+@cli.command()
+@click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
+@click.option("--envs", default=",".join(ENV_NAMES), show_default=True)
+@click.option("--archs", default=",".join(ARCHS), show_default=True)
+@click.option("--sigmas", default=",".join(map(str, SIGMAS_TRAIN)), show_default=True)
+@click.option("--seeds", default="0-4", show_default=True, help="A range 0-4 or a list 0,1,2.")
+@click.option("--format", "formats", default="md,tex,csv", show_default=True)
+@click.option("--tables", default=",".join(TABLES), show_default=True)
+@ARTIFACTS_OPTION
+def reproduce(profile, envs, archs, sigmas, seeds, formats, tables, artifacts):
+    """Rebuild every paper table from the cached cells (missing cells shown as missing).
+
+    Example: python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2
+    """
+    envs = _list(envs, str, ENV_NAMES, "env")
+    archs = _list(archs, str, ARCHS, "arch")
+    sigmas = _list(sigmas, float, SIGMAS_TRAIN, "sigma")
+    seeds = _list(seeds, int, what="seed")
+    formats = _list(formats, str, FORMATS, "format")
+    labels = _list(tables, str, TABLES, "table")
+    cells = [(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
+    evaluated = [c for c in cells if cell_results(artifacts, *c[:3], [c[3]], c[2])]
+    click.echo(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
+               f"{len(cells)} cells, profile {profile}; evaluated: {len(evaluated)}, "
+               f"missing: {len(cells) - len(evaluated)}")
+    out = Path(artifacts) / "tables"
+    for label in labels:
+        table = build_table(label, artifacts, envs, sigmas, seeds, profile)
+        for fmt in formats:
+            write_atomic(out / f"{label.split(':')[1]}.{fmt}", render_table(table, fmt))
+        click.echo("\n" + render_table(table, "md"))
+    if len(evaluated) < len(cells):
+        click.echo(f"{len(cells) - len(evaluated)} cells are missing (shown as {MISSING}). This version "
+                   "cannot train them yet: the training commands land with the SAC issue.")
+    click.echo(f"tables written to {out}")
+
+
+@cli.command()
+@click.option("--what", type=click.Choice(["env"]), default="env", show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)
+def bench(what, steps):
+    """Measure the hot paths side by side in one run and print the ratios.
+
+    Example: python dmap.py bench --what env
+    """
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core, as stated
+    for line in bench_env(steps=steps):
+        click.echo(line)
+
+
+if __name__ == "__main__":
+    cli()

@@ -1,0 +1,350 @@
+"""Tests of dmap.py, grouped in the order of its sections (smoke budgets only)."""
+import json
+import multiprocessing as mp
+import os
+import re
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import dmap
+
+ENVS = dmap.ENV_NAMES
+
+
+def body_files():
+    return sorted(f for f in os.listdir("/dev/shm") if f.startswith("dmap_body_")) \
+        if os.path.isdir("/dev/shm") else []
+
+
+# ---------------------------------------------------------------------------------------------
+# 2. Morphology and environments
+# ---------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_check_env_passes(env_name):
+    check_env(gym.make(dmap.GYM_IDS[env_name], sigma=0.3).unwrapped, skip_render_check=False)
+    check_env(dmap.make_env(env_name, sigma=0.3), skip_render_check=True)
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_zero_perturbation_replays_stock_env(env_name):
+    """1000 steps of fixed random actions (resets included) match the stock env exactly."""
+    ours, stock = gym.make(dmap.GYM_IDS[env_name], sigma=0.0), gym.make(dmap.STOCK_IDS[env_name])
+    acts = np.random.default_rng(1).uniform(-1, 1, (1000, ours.action_space.shape[0])).astype(np.float32)
+    o1, info = ours.reset(seed=7)
+    o2, _ = stock.reset(seed=7)
+    assert np.all(info["morphology"] == 0)
+    for a in acts:
+        np.testing.assert_allclose(o1, o2, atol=1e-6)
+        o1, r1, t1, tr1, _ = ours.step(a)
+        o2, r2, t2, tr2, _ = stock.step(a)
+        assert abs(r1 - r2) <= 1e-6 and (t1, tr1) == (t2, tr2)
+        if t1 or tr1:
+            o1, _ = ours.reset()
+            o2, _ = stock.reset()
+
+
+def _shapes(client, body):
+    """{link name: [(length, radius) of each visual shape]} and {link name: link frame position}."""
+    names = {-1: client.getBodyInfo(body)[0].decode()}
+    names.update({j: client.getJointInfo(body, j)[12].decode() for j in range(client.getNumJoints(body))})
+    shapes = {}
+    for v in client.getVisualShapeData(body):
+        dims = (v[3][0], v[3][0]) if v[2] == 2 else (v[3][0], v[3][1])  # sphere: (radius, radius)
+        shapes.setdefault(names[v[1]], []).append(dims)
+    frames = {names[j]: np.array(client.getLinkState(body, j)[4]) for j in range(client.getNumJoints(body))}
+    return shapes, frames
+
+
+def _loaded(env_name, p):
+    env = gym.make(dmap.GYM_IDS[env_name]).unwrapped
+    env.reset(seed=0, options={"morphology": p})
+    # joint noise would move the frames: read the geometry at zero joint angles
+    for j in env.ordered_joints:
+        j.reset_current_position(0.0, 0.0)
+    return env, _shapes(env._p, env.robot.objects[0])
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_loaded_body_has_the_perturbed_geometry(env_name):
+    """Radii and segment lengths read back from PyBullet equal stock x (1+p), group by group.
+
+    getCollisionShapeData crashes PyBullet 3.2.7 on MJCF capsules, so the shapes are read from
+    getVisualShapeData (built from the same geoms) and the segment ends from link frames.
+    """
+    n = len(dmap.MORPHOLOGY_NAMES[env_name])
+    p = np.linspace(-0.45, 0.45, n)[np.random.default_rng(3).permutation(n)]
+    _, (stock_shapes, stock_frames) = _loaded(env_name, np.zeros(n))
+    _, (shapes, frames) = _loaded(env_name, p)
+    root = dmap._stock_tree(env_name).getroot()
+    body_of = {g.get("name"): (b.get("name"), list(b.findall("geom")).index(g))
+               for b in root.iter("body") for g in b.findall("geom")}
+    for (name, kind, geoms), value in zip(dmap.MORPHOLOGY[env_name], p):
+        for geom in geoms:
+            body, k = body_of[geom]
+            link = body if body in shapes else next(iter(shapes))  # the root body is the base
+            length, radius = shapes[link][k]
+            stock_length, stock_radius = stock_shapes[link][k]
+            if kind == "thickness":
+                assert radius == pytest.approx(stock_radius * (1 + value), rel=1e-5), (name, geom)
+            elif root.find(f".//geom[@name='{geom}']").get("type") != "sphere":
+                assert length == pytest.approx(stock_length * (1 + value), rel=1e-5), (name, geom)
+    # child joints sit at the moved segment ends: pivot distances scale with the segment
+    chains = {"hopper": [("link0_6", "link0_8", "leg_length"), ("link0_8", "link0_10", "leg_length")],
+              "walker": [("link0_6", "link0_8", "leg_length"), ("link0_12", "link0_14", "leg_length")],
+              "ant": [("link0_3", "link0_5", "front_left_leg_length"),
+                      ("link0_18", "link0_20", "back_right_leg_length")],
+              "half_cheetah": [("link0_6", "link0_12", "torso_length")]}[env_name]
+    for a, b, name in chains:
+        value = p[dmap.MORPHOLOGY_NAMES[env_name].index(name)]
+        d, d0 = np.linalg.norm(frames[a] - frames[b]), np.linalg.norm(stock_frames[a] - stock_frames[b])
+        assert d == pytest.approx(d0 * (1 + value), rel=1e-5), (a, b, name)
+
+
+@pytest.mark.parametrize("env_name", ["hopper", "walker"])
+def test_body_starts_standing_on_the_floor(env_name):
+    """The lift keeps the lowest point at the stock height: longer legs raise the torso."""
+    n = len(dmap.MORPHOLOGY_NAMES[env_name])
+    longer, shorter = np.zeros(n), np.zeros(n)
+    longer[3], shorter[3] = 0.4, -0.4
+    (_, lift_up), (_, lift_down) = dmap.perturbed_mjcf(env_name, longer), dmap.perturbed_mjcf(env_name, shorter)
+    assert lift_up == pytest.approx(0.4 * 0.95) and lift_down == pytest.approx(-0.4 * 0.95)
+    env = gym.make(dmap.GYM_IDS[env_name]).unwrapped
+    env.reset(seed=0, options={"morphology": longer})
+    assert env.robot.initial_z == pytest.approx(1.25 + 0.38, abs=1e-6)
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_sampling_range_variety_and_seeding(env_name):
+    for sigma in (0.1, 0.5):
+        env = gym.make(dmap.GYM_IDS[env_name], sigma=sigma)
+        ps = [env.reset(seed=5 if i == 0 else None)[1]["morphology"] for i in range(8)]
+        ps = np.array(ps)
+        assert np.all(np.abs(ps) <= sigma) and len({tuple(p) for p in ps}) == len(ps)
+        if env_name == "half_cheetah" and sigma >= 0.5:
+            limbs = [dmap.MORPHOLOGY_NAMES[env_name].index(n) for n in dmap.CHEETAH_LIMBS]
+            assert ps[:, limbs].min() >= -0.3
+        again = gym.make(dmap.GYM_IDS[env_name], sigma=sigma)
+        qs = [again.reset(seed=5 if i == 0 else None)[1]["morphology"] for i in range(8)]
+        np.testing.assert_array_equal(ps, np.array(qs))
+
+
+def test_cheetah_clip_only_from_sigma_05():
+    rng = np.random.default_rng(0)
+    low = dmap.sample_morphology("half_cheetah", 0.3, rng, n=2000)
+    high = dmap.sample_morphology("half_cheetah", 0.7, rng, n=2000)
+    limbs = [dmap.MORPHOLOGY_NAMES["half_cheetah"].index(n) for n in dmap.CHEETAH_LIMBS]
+    others = [i for i in range(7) if i not in limbs]
+    assert low.min() < -0.29 and high[:, limbs].min() == -0.3 and high[:, others].min() < -0.6
+
+
+def test_bad_input_is_one_clear_error():
+    with pytest.raises(dmap.DmapError, match="unknown env 'mouse'"):
+        dmap.make_env("mouse")
+    for sigma in (1.0, -0.1, 2):
+        with pytest.raises(ValueError, match=r"sigma must lie in \[0, 1\)"):
+            gym.make(dmap.GYM_IDS["hopper"], sigma=sigma)
+    env = gym.make(dmap.GYM_IDS["hopper"])
+    with pytest.raises(ValueError, match="needs 5 values"):
+        env.reset(options={"morphology": [0.1, 0.2]})
+    with pytest.raises(ValueError, match=r"in \[-1, 1\]"):
+        env.reset(options={"morphology": [0, 0, 0, 1.5, 0]})
+    with pytest.raises(ValueError, match="thickness must stay > -1"):
+        env.reset(options={"morphology": [-1, 0, 0, 0, 0]})
+    with pytest.raises(ValueError, match="finite"):
+        env.unwrapped.set_morphology([0, np.nan, 0, 0, 0])
+
+
+def test_amputated_limb_is_still_a_valid_body():
+    env = gym.make(dmap.GYM_IDS["ant"])
+    p = np.zeros(9)
+    p[5] = -1.0  # front left leg at a 1 % stub
+    env.reset(seed=0, options={"morphology": p})
+    for _ in range(50):
+        obs, reward, *_ = env.step(env.action_space.sample())
+    assert np.all(np.isfinite(obs)) and np.isfinite(reward)
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_set_morphology_switches_mid_episode(env_name):
+    env = gym.make(dmap.GYM_IDS[env_name], sigma=0.1)
+    env.reset(seed=2)
+    for _ in range(20):
+        env.step(np.full(env.action_space.shape, 0.1, np.float32))
+    u = env.unwrapped
+    angles = [j.get_position() for j in u.ordered_joints]
+    p2 = np.full(len(dmap.MORPHOLOGY_NAMES[env_name]), 0.25)
+    u.set_morphology(p2)
+    np.testing.assert_allclose([j.get_position() for j in u.ordered_joints], angles, atol=1e-9)
+    shapes, _ = _shapes(u._p, u.robot.objects[0])
+    _, (expect, _) = _loaded(env_name, p2)
+    assert shapes == expect
+    for _ in range(5):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
+        assert np.all(np.isfinite(obs)) and np.isfinite(reward) and not terminated
+    np.testing.assert_array_equal(info["morphology"], p2)
+
+
+def test_no_temp_files_left_behind():
+    before = body_files()
+    env = gym.make(dmap.GYM_IDS["walker"], sigma=0.5)
+    for i in range(5):
+        env.reset(seed=i)
+    env.unwrapped.set_morphology(np.zeros(5))
+    assert body_files() == before
+
+
+def _build_and_read(args):
+    env_name, value = args
+    p = np.full(len(dmap.MORPHOLOGY_NAMES[env_name]), value)
+    radii = []
+    env = gym.make(dmap.GYM_IDS[env_name]).unwrapped
+    for _ in range(15):
+        env.reset(options={"morphology": p})
+        radii.append(sorted(r for shapes in _shapes(env._p, env.robot.objects[0])[0].values()
+                            for _, r in shapes))
+    return radii
+
+
+def test_two_processes_building_bodies_do_not_interfere():
+    with mp.get_context("spawn").Pool(2) as pool:
+        a, b = pool.map(_build_and_read, [("hopper", 0.3), ("hopper", -0.3)])
+    assert all(r == a[0] for r in a) and all(r == b[0] for r in b)
+    assert a[0] == pytest.approx([x * 1.3 for x in sorted([0.05, 0.05, 0.04, 0.06])], rel=1e-5)
+    assert b[0] == pytest.approx([x * 0.7 for x in sorted([0.05, 0.05, 0.04, 0.06])], rel=1e-5)
+
+
+# --- Test sets ---------------------------------------------------------------------------------
+
+def test_committed_testsets_are_the_generated_ones():
+    for env_name in ENVS:
+        for sigma in dmap.SIGMAS_TEST:
+            assert dmap.testset_path(env_name, sigma).read_text() == dmap.make_testset(env_name, sigma)
+            bodies, checksum = dmap.load_testset(env_name, sigma)
+            assert bodies.shape == (100, len(dmap.MORPHOLOGY_NAMES[env_name]))
+            assert np.abs(bodies).max() <= sigma and len(checksum) == 64
+
+
+def test_testset_seed_stream_is_not_a_training_stream():
+    """No training seed 0..999 reproduces a test body (the streams are disjoint)."""
+    bodies, _ = dmap.load_testset("hopper", 0.1)
+    first = set(np.round(bodies[:, 0], 6))
+    for seed in range(1000):
+        rng = np.random.default_rng(np.random.SeedSequence(seed, spawn_key=(dmap.MORPH_STREAM,)))
+        assert round(float(dmap.sample_morphology("hopper", 0.1, rng)[0]), 6) not in first
+
+
+def test_testset_missing_or_edited_is_refused(tmp_path, monkeypatch):
+    shutil.copytree(dmap.TESTSET_DIR, tmp_path / "testsets")
+    monkeypatch.setattr(dmap, "TESTSET_DIR", tmp_path / "testsets")
+    monkeypatch.setattr(dmap, "ROOT", tmp_path)
+    path = dmap.testset_path("hopper", 0.3)
+    text = path.read_text()
+    first = json.loads(text)["bodies"][0][0]
+    path.write_text(text.replace(json.dumps(first), json.dumps(round(first + 0.01, 6)), 1))
+    with pytest.raises(dmap.DmapError, match="edited or is corrupt"):
+        dmap.load_testset("hopper", 0.3)
+    path.write_text(text[:200])
+    with pytest.raises(dmap.DmapError, match="edited or is corrupt"):
+        dmap.load_testset("hopper", 0.3)
+    path.unlink()
+    with pytest.raises(dmap.DmapError, match="is missing"):
+        dmap.load_testset("hopper", 0.3)
+    with pytest.raises(dmap.DmapError, match="pass --force"):
+        dmap.write_testsets()
+    dmap.write_testsets(force=True)
+    assert path.read_text() == text
+
+
+# ---------------------------------------------------------------------------------------------
+# 3. History
+# ---------------------------------------------------------------------------------------------
+
+def test_history_is_zero_padded_and_oldest_first():
+    env = dmap.make_env("hopper", sigma=0.1)
+    obs, _ = env.reset(seed=0)
+    assert obs["history"].shape == (15 + 3, dmap.T)
+    assert not obs["history"].any() and not obs["prev_action"].any()
+    states, actions = [obs["state"]], []
+    for t in range(40):
+        a = np.full(3, (t % 7) / 7 - 0.5, np.float32)
+        obs, *_ = env.step(a)
+        actions.append(a)
+        states.append(obs["state"])
+        k = min(t + 1, dmap.T)      # pairs available so far
+        h = obs["history"]
+        assert not h[:, :dmap.T - k].any()
+        np.testing.assert_array_equal(h[:15, dmap.T - k:], np.array(states[t + 1 - k:t + 1]).T)
+        np.testing.assert_array_equal(h[15:, dmap.T - k:], np.array(actions[t + 1 - k:t + 1]).T)
+        np.testing.assert_array_equal(obs["prev_action"], a)
+
+
+# ---------------------------------------------------------------------------------------------
+# 8. Tables and 9. Command line
+# ---------------------------------------------------------------------------------------------
+
+def run_cli(*args, **kw):
+    return subprocess.run([sys.executable, dmap.__file__, *args], capture_output=True, text=True,
+                          timeout=300, **kw)
+
+
+def test_help_lists_every_command_with_an_example():
+    out = run_cli("--help")
+    assert out.returncode == 0
+    commands = [c for c in dmap.cli.commands]
+    for c in commands:
+        assert c in out.stdout
+        sub = run_cli(c, "--help")
+        assert sub.returncode == 0 and "Example: python dmap.py" in sub.stdout
+
+
+def test_reproduce_without_results_marks_every_cell_missing(tmp_path):
+    out = run_cli("reproduce", "--artifacts", str(tmp_path), "--envs", "hopper,ant", "--seeds", "0-1")
+    assert out.returncode == 0, out.stderr
+    assert "missing: 72" in out.stdout and "—" in out.stdout
+    assert not re.search(r"\d ± \d", out.stdout)  # no number anywhere: nothing was trained
+    for label in dmap.TABLES:
+        assert f"**{label}**" in out.stdout
+        for fmt in dmap.FORMATS:
+            assert (tmp_path / "tables" / f"{label.split(':')[1]}.{fmt}").stat().st_size > 0
+
+
+def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
+    for args in (["reproduce", "--envs", "mouse"], ["reproduce", "--format", "xls"],
+                 ["reproduce", "--sigmas", "0.2"], ["testsets"]):
+        out = run_cli(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run_cli(*args)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert out.stderr.strip().startswith("Error:") and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_table_cells_from_result_files(tmp_path):
+    """mean +- SEM over (seed, body) episodes and the paired t-test agree with scipy."""
+    from scipy import stats
+    rng = np.random.default_rng(0)
+    checksum = dmap.load_testset("hopper", 0.3)[1]
+    data = {}
+    for arch, shift in (("simple", 0.0), ("oracle", 80.0)):
+        for seed in (0, 1):
+            returns = rng.normal(1000 + shift, 50, 100)
+            data[arch, seed] = returns
+            dmap.write_atomic(dmap.eval_path(tmp_path, "hopper", arch, 0.3, seed, 0.3),
+                              json.dumps({"returns": returns.tolist(), "lengths": [1000] * 100,
+                                          "testset_sha256": checksum}))
+    table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    all_simple = np.concatenate([data["simple", 0], data["simple", 1]])
+    simple_cell, oracle_cell = table["rows"][0][1], table["rows"][0][2]
+    assert simple_cell == (f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}", False)
+    p = stats.ttest_rel((data["simple", 0] + data["simple", 1]) / 2,
+                        (data["oracle", 0] + data["oracle", 1]) / 2).pvalue
+    assert dmap.paired_p({0: data["simple", 0], 1: data["simple", 1]},
+                         {0: data["oracle", 0], 1: data["oracle", 1]}) == pytest.approx(p)
+    assert p < 1e-3 and oracle_cell[1] is True
+    partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
+    assert "(2/3 seeds)" in partial["rows"][0][1][0]
