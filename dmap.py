@@ -636,6 +636,348 @@ class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 
 # =============================================================================================
+# 4. Networks
+# Owns every actor and critic of SPEC §3 and the arch registry. Uses section 1 (T) and torch.
+# Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
+# =============================================================================================
+
+import torch  # noqa: E402
+from torch import nn  # noqa: E402
+from torch.nn import functional as F  # noqa: E402
+
+LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
+N_Z = 4          # morphology encoding size (Oracle, TCN, RMA)
+N_V = 4          # DMAP value encoding size
+CONV = ((5, 4), (3, 1), (3, 1))  # (kernel, stride) per TCN layer: 30 -> 7 -> 5 -> 3
+CONV_FILTERS = 32
+
+
+def mlp(sizes, out_act=None):
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    if out_act is not None:
+        layers.append(out_act)
+    return nn.Sequential(*layers)
+
+
+class GroupLinear(nn.Module):
+    """G independent linear layers run as one bmm: x (G, B, in) -> (G, B, out)."""
+
+    def __init__(self, groups, n_in, n_out):
+        super().__init__()
+        bound = 1.0 / math.sqrt(n_in)  # nn.Linear's default init, per group
+        self.weight = nn.Parameter(torch.empty(groups, n_in, n_out).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(groups, 1, n_out).uniform_(-bound, bound))
+
+    def forward(self, x):
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+def group_mlp(groups, sizes):
+    layers = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(GroupLinear(groups, a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class TemporalConv(nn.Module):
+    """The TCN stack (32 filters, k [5, 3, 3], s [4, 1, 1], no padding) as unfold + matmul.
+
+    x (N, T, c_in) channels-last -> (N, 3 * 32). Same weights and count as nn.Conv1d; the
+    unfold view feeds one matmul per layer, which is faster than Conv1d for many short rows.
+    """
+
+    def __init__(self, c_in):
+        super().__init__()
+        self.layers = nn.ModuleList()
+        for k, _ in CONV:
+            self.layers.append(nn.Linear(k * c_in, CONV_FILTERS))
+            c_in = CONV_FILTERS
+        self.out_len = conv_out_len(T)
+
+    def forward(self, x):
+        for (k, stride), layer in zip(CONV, self.layers):
+            x = x.unfold(1, k, stride)                       # (N, L, c, k): weights are (c, k)-major
+            x = torch.relu(layer(x.reshape(x.shape[0], x.shape[1], -1)))
+        return x.reshape(x.shape[0], -1)
+
+
+def conv_out_len(length):
+    for k, stride in CONV:
+        length = (length - k) // stride + 1
+    return length
+
+
+def squash_head(out, n_a):
+    """(..., 2 n_a) -> mean, clamped log-std."""
+    mean, log_std = out[..., :n_a], out[..., n_a:]
+    return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+
+class SimpleActor(nn.Module):
+    inputs = ("state",)
+
+    def __init__(self, n_s, n_a, n_p):
+        super().__init__()
+        self.n_a = n_a
+        self.net = mlp([n_s, 256, 256, 2 * n_a])
+
+    def forward(self, obs):
+        return (*squash_head(self.net(obs["state"]), self.n_a), {})
+
+
+class OracleActor(nn.Module):
+    """Morphology encoder z = tanh(MLP[256, 128](p)) -> 4, policy MLP[128, 128] on (s, a_prev, z)."""
+    inputs = ("state", "prev_action", "morphology")
+
+    def __init__(self, n_s, n_a, n_p):
+        super().__init__()
+        self.n_a = n_a
+        self.encoder = mlp([n_p, 256, 128, N_Z], nn.Tanh())
+        self.policy = mlp([n_s + n_a + N_Z, 128, 128, 2 * n_a])
+
+    def act_from(self, obs, z):
+        return squash_head(self.policy(torch.cat([obs["state"], obs["prev_action"], z], -1)), self.n_a)
+
+    def forward(self, obs):
+        z = self.encoder(obs["morphology"])
+        return (*self.act_from(obs, z), {"z": z})
+
+
+class TCNEncoder(nn.Module):
+    """Per-step MLP[128, 32] on (s, a), the temporal conv stack, then a linear map to 4."""
+
+    def __init__(self, n_s, n_a):
+        super().__init__()
+        self.step = mlp([n_s + n_a, 128, CONV_FILTERS], nn.ReLU())
+        self.conv = TemporalConv(CONV_FILTERS)
+        self.out = nn.Linear(CONV_FILTERS * self.conv.out_len, N_Z)
+
+    def forward(self, history):                              # (B, C, T)
+        return self.out(self.conv(self.step(history.transpose(1, 2))))
+
+
+class TCNActor(nn.Module):
+    inputs = ("state", "prev_action", "history")
+
+    def __init__(self, n_s, n_a, n_p):
+        super().__init__()
+        self.n_a = n_a
+        self.encoder = TCNEncoder(n_s, n_a)
+        self.policy = mlp([n_s + n_a + N_Z, 128, 128, 2 * n_a])
+
+    def forward(self, obs):
+        z = self.encoder(obs["history"])
+        out = self.policy(torch.cat([obs["state"], obs["prev_action"], z], -1))
+        return (*squash_head(out, self.n_a), {"z": z})
+
+
+class RMAActor(nn.Module):
+    """RMA phase 2: a TCN adaptation module estimates z from H(t); the Oracle policy is frozen."""
+    inputs = ("state", "prev_action", "history")
+
+    def __init__(self, n_s, n_a, n_p):
+        super().__init__()
+        self.oracle = OracleActor(n_s, n_a, n_p)
+        self.adapter = TCNEncoder(n_s, n_a)
+        self.oracle.requires_grad_(False)
+
+    def forward(self, obs):
+        z = self.adapter(obs["history"])
+        return (*self.oracle.act_from(obs, z), {"z": z})
+
+
+class DMAPActor(nn.Module):
+    """DMAP (paper §3): per-channel TCN -> keys and values, attention over channels, N_A controllers.
+
+    Each of the C history rows runs through the same single-input-channel conv stack and
+    MLP[128, 32]; k_i in R^{N_A}, v_i in R^{N_V}. K = softmax over the C channels of each column
+    of K~, so joint j's attention sums to 1; e_j = K[:, j]^T V. Joint controller j, MLP[32, 32]
+    on (s_t, a_{t-1}, e_j), gives (mean_j, log-std_j); the N_A controllers are one bmm.
+    `ablate=True` is DMAP-ne: every e_j set to zero (test-time ablation, same weights).
+    """
+    inputs = ("state", "prev_action", "history")
+
+    def __init__(self, n_s, n_a, n_p):
+        super().__init__()
+        self.n_a = n_a
+        self.conv = TemporalConv(1)
+        self.features = mlp([CONV_FILTERS * self.conv.out_len, 128, 32], nn.ReLU())
+        self.key = nn.Linear(32, n_a)
+        self.value = nn.Linear(32, N_V)
+        self.controllers = group_mlp(n_a, [n_s + n_a + N_V, 32, 32, 2])
+
+    def attention(self, history):
+        """K (B, C, N_A), columns summing to 1 over channels, and E = K^T V (B, N_A, N_V)."""
+        b, c, t = history.shape
+        f = self.features(self.conv(history.reshape(b * c, t, 1))).reshape(b, c, -1)
+        K = torch.softmax(self.key(f), dim=1)
+        return K, K.transpose(1, 2) @ self.value(f)
+
+    def act_from(self, obs, E):
+        """Joint controller j on (s_t, a_{t-1}, e_j), all N_A of them in one bmm."""
+        sa = torch.cat([obs["state"], obs["prev_action"]], -1)              # (B, N_S + N_A)
+        x = torch.cat([sa.unsqueeze(0).expand(self.n_a, -1, -1), E.transpose(0, 1)], -1)
+        out = self.controllers(x)                                            # (N_A, B, 2)
+        return out[..., 0].T, out[..., 1].T.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def forward(self, obs, ablate=False):
+        K, E = self.attention(obs["history"])
+        if ablate:
+            E = torch.zeros_like(E)
+        return (*self.act_from(obs, E), {"K": K, "E": E})
+
+
+class SimpleCritic(nn.Module):
+    """Twin Q MLP[256, 256] on (s, a), both Qs in one bmm: -> (2, B)."""
+    inputs = ("state",)
+
+    def __init__(self, n_s, n_a, n_p):
+        super().__init__()
+        self.q = group_mlp(2, [n_s + n_a, 256, 256, 1])
+
+    def forward(self, obs, action):
+        x = torch.cat([obs["state"], action], -1)
+        return self.q(x.unsqueeze(0).expand(2, -1, -1)).squeeze(-1)
+
+
+class OracleCritic(nn.Module):
+    """Twin oracle critics: z = tanh(MLP[256, 128](p)) -> 4, Q MLP[128, 128] on (s, a_prev, z, a)."""
+    inputs = ("state", "prev_action", "morphology")
+
+    def __init__(self, n_s, n_a, n_p):
+        super().__init__()
+        self.encoder = group_mlp(2, [n_p, 256, 128, N_Z])
+        self.q = group_mlp(2, [n_s + n_a + N_Z + n_a, 128, 128, 1])
+
+    def forward(self, obs, action):
+        z = torch.tanh(self.encoder(obs["morphology"].unsqueeze(0).expand(2, -1, -1)))
+        sa = torch.cat([obs["state"], obs["prev_action"]], -1).unsqueeze(0).expand(2, -1, -1)
+        return self.q(torch.cat([sa, z, action.unsqueeze(0).expand(2, -1, -1)], -1)).squeeze(-1)
+
+
+# arch -> (actor, critic). What each network reads is its `inputs`: only the Oracle actor and
+# the oracle critic read the morphology. DMAP-ne is DMAP's actor with ablate=True.
+ARCH_NETS = {"simple": (SimpleActor, SimpleCritic), "oracle": (OracleActor, OracleCritic),
+             "tcn": (TCNActor, OracleCritic), "rma": (RMAActor, OracleCritic),
+             "dmap": (DMAPActor, OracleCritic)}
+
+
+def env_dims(env_name):
+    return len(STATE_NAMES[env_name]), len(ACTION_NAMES[env_name]), len(MORPHOLOGY_NAMES[env_name])
+
+
+def build_nets(arch, env_name):
+    if arch not in ARCH_NETS:
+        raise DmapError(f"unknown arch {arch!r}: choose from {', '.join(ARCH_NETS)}")
+    actor_cls, critic_cls = ARCH_NETS[arch]
+    dims = env_dims(env_name)
+    return actor_cls(*dims), critic_cls(*dims)
+
+
+def n_params(module, trainable_only=False):
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+# =============================================================================================
+# 5. Soft Actor-Critic
+# Owns the SAC losses and one gradient update (SPEC §4 hyperparameters). Uses section 4.
+# A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
+# =============================================================================================
+
+SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0}
+
+
+def squashed_sample(mean, log_std):
+    """a = tanh(u), u ~ N(mean, std), and log pi(a) with the tanh change of variables."""
+    u = mean + log_std.exp() * torch.randn_like(mean)
+    log_prob = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)  # log(1 - tanh(u)^2)
+    return torch.tanh(u), log_prob
+
+
+def pick(obs, module):
+    """The inputs a network declares, and nothing else (only Oracle nets see the morphology)."""
+    return {k: obs[k] for k in module.inputs}
+
+
+class SAC:
+    """Actor, twin critic + target, log alpha and their Adam optimisers (one object to save)."""
+
+    def __init__(self, arch, env_name, device="cpu", hp=SAC_HPARAMS):
+        self.hp, self.device = dict(hp), torch.device(device)
+        self.actor, self.critic = (m.to(self.device) for m in build_nets(arch, env_name))
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_alpha = torch.tensor(math.log(hp["initial_alpha"]), device=self.device, requires_grad=True)
+        self.target_entropy = -float(env_dims(env_name)[1])
+        trainable = [p for p in self.actor.parameters() if p.requires_grad]
+        self.actor_opt = torch.optim.Adam(trainable, lr=hp["lr"])
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=hp["lr"])
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=hp["lr"])
+
+    def critic_loss(self, batch, weights=None):
+        """Clipped double-Q TD loss; returns it and |TD| per sample (the new PER priorities)."""
+        with torch.no_grad():
+            mean, log_std, _ = self.actor(pick(batch["next_obs"], self.actor))
+            next_action, next_logp = squashed_sample(mean, log_std)
+            q_next = self.critic_target(pick(batch["next_obs"], self.critic), next_action).min(0).values
+            target = batch["reward"] + self.hp["gamma"] * (1.0 - batch["done"]) * (
+                q_next - self.log_alpha.exp() * next_logp)
+        q = self.critic(pick(batch["obs"], self.critic), batch["action"])       # (2, B)
+        td = q - target
+        w = 1.0 if weights is None else weights
+        return (w * td.pow(2)).mean(1).sum(), td.abs().max(0).values.detach()
+
+    def actor_alpha_loss(self, batch):
+        mean, log_std, _ = self.actor(pick(batch["obs"], self.actor))
+        action, logp = squashed_sample(mean, log_std)
+        q = self.critic(pick(batch["obs"], self.critic), action).min(0).values
+        actor_loss = (self.log_alpha.exp().detach() * logp - q).mean()
+        alpha_loss = -(self.log_alpha * (logp.detach() + self.target_entropy)).mean()
+        return actor_loss, alpha_loss
+
+    def update(self, batch, weights=None):
+        """One full SAC step: critic, actor (critic frozen), alpha, Polyak target update."""
+        critic_loss, td = self.critic_loss(batch, weights)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        self.critic.requires_grad_(False)
+        actor_loss, alpha_loss = self.actor_alpha_loss(batch)
+        self.actor_opt.zero_grad(set_to_none=True)
+        self.alpha_opt.zero_grad(set_to_none=True)
+        (actor_loss + alpha_loss).backward()   # disjoint parameters: one backward serves both
+        self.actor_opt.step()
+        self.alpha_opt.step()
+        self.critic.requires_grad_(True)
+        with torch.no_grad():
+            torch._foreach_lerp_(list(self.critic_target.parameters()), list(self.critic.parameters()),
+                                 self.hp["tau"])
+        return {"critic_loss": critic_loss.detach(), "actor_loss": actor_loss.detach(),
+                "alpha": self.log_alpha.detach().exp()}, td
+
+
+def random_batch(env_name, batch_size, device="cpu", generator=None):
+    """A batch of the right shapes (benchmarks and tests; training samples the replay buffer)."""
+    n_s, n_a, n_p = env_dims(env_name)
+    g = generator
+
+    def obs():
+        return {"state": torch.randn(batch_size, n_s, generator=g), "prev_action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
+                "history": torch.randn(batch_size, n_s + n_a, T, generator=g),
+                "morphology": torch.rand(batch_size, n_p, generator=g) - 0.5}
+    batch = {"obs": obs(), "next_obs": obs(), "action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
+             "reward": torch.randn(batch_size, generator=g), "done": (torch.rand(batch_size, generator=g) < 0.05).float()}
+    return {k: ({kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device))
+            for k, v in batch.items()}
+
+
+# =============================================================================================
 # 7. Evaluation and statistics
 # Owns the artifact layout, the eval files and mean +- SEM / paired t-test over them.
 # Uses sections 1-2 (test set checksums).
@@ -822,6 +1164,57 @@ def bench_env(steps=3000, block=500):
     return lines
 
 
+def _timed(fn, min_seconds=1.0, warmup=2):
+    for _ in range(warmup):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < min_seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def matmul_gflops(n=512):
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
+
+
+def bench_update(envs=("ant", "hopper"), batch_size=256):
+    """Updates/s, FLOPs per update and achieved GFLOP/s per arch, beside plain matmul GFLOP/s."""
+    from torch.utils.flop_counter import FlopCounterMode
+    peak = matmul_gflops()
+    lines = [f"matmul 512x512 fp32, {torch.get_num_threads()} thread(s): {peak:.1f} GFLOP/s"]
+    for env_name in envs:
+        batch = random_batch(env_name, batch_size)
+        for arch in ARCH_NETS:
+            sac = SAC(arch, env_name)
+            with FlopCounterMode(display=False) as counter:
+                sac.update(batch)
+            flops = counter.get_total_flops()
+            rate = _timed(lambda: sac.update(batch))
+            lines.append(f"update {env_name:7s} {arch:7s} {rate:7.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
+                         f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%)")
+    lines.append(bench_joint_controllers())
+    return lines
+
+
+def bench_joint_controllers(env_name="ant", batch_size=256):
+    """DMAP's N_A controllers as one bmm vs a Python loop of N_A separate MLPs (forward + backward)."""
+    n_s, n_a, _ = env_dims(env_name)
+    sizes = [n_s + n_a + N_V, 32, 32, 2]
+    grouped, loop = group_mlp(n_a, sizes), nn.ModuleList([mlp(sizes) for _ in range(n_a)])
+    x = torch.randn(n_a, batch_size, sizes[0])
+
+    def run_grouped():
+        grouped(x).sum().backward()
+
+    def run_loop():
+        torch.stack([net(x[j]) for j, net in enumerate(loop)]).sum().backward()
+    g, l = _timed(run_grouped), _timed(run_loop)
+    return (f"joint controllers {env_name} ({n_a} joints, batch {batch_size}): batched {g:.0f}/s, "
+            f"python loop {l:.0f}/s, speed-up {g / l:.1f}x (target >= 3x)")
+
+
 # =============================================================================================
 # 9. Command line
 # Owns the click commands; each one validates its input, then calls the sections above.
@@ -917,17 +1310,36 @@ def reproduce(profile, envs, archs, sigmas, seeds, formats, tables, artifacts):
 
 
 @cli.command()
-@click.option("--what", type=click.Choice(["env"]), default="env", show_default=True)
-@click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True)
+@click.option("--what", type=click.Choice(["env", "update"]), default="env", show_default=True)
+@click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True,
+              help="Env steps per env (--what env).")
 def bench(what, steps):
-    """Measure the hot paths side by side in one run and print the ratios.
+    """Measure the hot paths side by side in one run, on one core, and print the ratios.
 
-    Example: python dmap.py bench --what env
+    Example: python dmap.py bench --what update
     """
     with contextlib.suppress(AttributeError, OSError):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core, as stated
-    for line in bench_env(steps=steps):
+    torch.set_num_threads(1)
+    for line in (bench_env(steps=steps) if what == "env" else bench_update()):
         click.echo(line)
+
+
+@cli.command()
+@click.option("--env", "env_name", type=click.Choice(ENV_NAMES), default="ant", show_default=True)
+def describe(env_name):
+    """Print every arch's networks and parameter counts for one env.
+
+    Example: python dmap.py describe --env ant
+    """
+    n_s, n_a, n_p = env_dims(env_name)
+    click.echo(f"{env_name}: N_S={n_s} N_A={n_a} morphology={n_p} history C x T = {n_s + n_a} x {T}")
+    for arch in ARCH_NETS:
+        actor, critic = build_nets(arch, env_name)
+        click.echo(f"{arch:7s} actor {n_params(actor):7d} params ({n_params(actor, True):7d} trainable), "
+                   f"reads {', '.join(actor.inputs)}; twin critic {n_params(critic):7d} params, "
+                   f"reads {', '.join(critic.inputs)} + action")
+    click.echo("dmap-ne: the dmap actor with every encoding e_j set to zero (no extra parameters)")
 
 
 if __name__ == "__main__":

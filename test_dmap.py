@@ -348,3 +348,136 @@ def test_table_cells_from_result_files(tmp_path):
     assert p < 1e-3 and oracle_cell[1] is True
     partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
     assert "(2/3 seeds)" in partial["rows"][0][1][0]
+
+
+# ---------------------------------------------------------------------------------------------
+# 4. Networks and 5. SAC
+# ---------------------------------------------------------------------------------------------
+
+torch = pytest.importorskip("torch")
+
+
+def lin(a, b):
+    return a * b + b
+
+
+def expected_params(env_name):
+    """Parameter counts from the layer sizes of the paper's table (hand-written, not read from code)."""
+    n_s, n_a, n_p = dmap.env_dims(env_name)
+    conv32 = lin(3 * 32, 32) * 2                       # conv layers 2 and 3, 32 -> 32 filters, k=3
+    tcn_encoder = lin(n_s + n_a, 128) + lin(128, 32) + lin(5 * 32, 32) + conv32 + lin(3 * 32, 4)
+    oracle_encoder = lin(n_p, 256) + lin(256, 128) + lin(128, 4)
+    policy128 = lin(n_s + n_a + 4, 128) + lin(128, 128) + lin(128, 2 * n_a)
+    oracle_critic = 2 * (oracle_encoder + lin(n_s + n_a + 4 + n_a, 128) + lin(128, 128) + lin(128, 1))
+    dmap_actor = (lin(5 * 1, 32) + conv32 + lin(96, 128) + lin(128, 32) + lin(32, n_a) + lin(32, 4)
+                  + n_a * ((n_s + n_a + 4) * 32 + 32 + 32 * 32 + 32 + 32 * 2 + 2))
+    return {"simple": (lin(n_s, 256) + lin(256, 256) + lin(256, 2 * n_a),
+                       2 * (lin(n_s + n_a, 256) + lin(256, 256) + lin(256, 1))),
+            "oracle": (oracle_encoder + policy128, oracle_critic),
+            "tcn": (tcn_encoder + policy128, oracle_critic),
+            "rma": (oracle_encoder + policy128 + tcn_encoder, oracle_critic),
+            "dmap": (dmap_actor, oracle_critic)}
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+def test_parameter_counts_match_the_paper_sizes(env_name):
+    for arch, (actor_count, critic_count) in expected_params(env_name).items():
+        actor, critic = dmap.build_nets(arch, env_name)
+        assert (dmap.n_params(actor), dmap.n_params(critic)) == (actor_count, critic_count), arch
+    out = run_cli("describe", "--env", env_name)
+    assert out.returncode == 0
+    for arch, (actor_count, critic_count) in expected_params(env_name).items():
+        assert f"{arch:7s} actor {actor_count:7d} params" in out.stdout
+        assert f"twin critic {critic_count:7d} params" in out.stdout
+
+
+def obs_batch(env_name, b=6, seed=0):
+    return dmap.random_batch(env_name, b, generator=torch.Generator().manual_seed(seed))["obs"]
+
+
+def test_dmap_attention_is_over_channels():
+    torch.manual_seed(0)
+    actor, _ = dmap.build_nets("dmap", "ant")
+    obs = obs_batch("ant")
+    K, E = actor.attention(obs["history"])
+    assert K.shape == (6, 36, 8) and E.shape == (6, 8, dmap.N_V)
+    torch.testing.assert_close(K.sum(1), torch.ones(6, 8))
+    perm = torch.randperm(36)
+    K2, E2 = actor.attention(obs["history"][:, perm])
+    torch.testing.assert_close(K2, K[:, perm])
+    torch.testing.assert_close(E2, E, atol=1e-5, rtol=1e-5)
+
+
+def test_each_joint_controller_reads_only_its_own_encoding():
+    torch.manual_seed(0)
+    actor, _ = dmap.build_nets("dmap", "hopper")
+    obs = obs_batch("hopper", b=1)
+    _, E = actor.attention(obs["history"])
+    jac = torch.autograd.functional.jacobian(lambda e: actor.act_from(obs, e)[0], E.detach())
+    jac = jac[0, :, 0].abs().sum(-1)                     # (action i, joint j): d mean_i / d e_j
+    assert (jac.diag() > 0).all()
+    assert torch.count_nonzero(jac - torch.diag(jac.diag())) == 0
+
+
+def test_dmap_ne_is_dmap_with_zero_encodings():
+    actor, _ = dmap.build_nets("dmap", "walker")
+    obs = obs_batch("walker")
+    mean, log_std, extra = actor(obs, ablate=True)
+    zero_mean, zero_log_std = actor.act_from(obs, torch.zeros_like(extra["E"]))
+    torch.testing.assert_close((mean, log_std), (zero_mean, zero_log_std))
+    assert not torch.allclose(actor(obs)[0], mean)
+
+
+def test_only_the_oracle_actor_reads_the_morphology():
+    for arch in dmap.ARCH_NETS:
+        actor, critic = dmap.build_nets(arch, "hopper")
+        assert ("morphology" in actor.inputs) == (arch == "oracle")
+        assert ("morphology" in critic.inputs) == (arch != "simple")
+        obs = obs_batch("hopper")
+        changed = dict(obs, morphology=obs["morphology"] + 0.3)
+        same = torch.equal(actor(dmap.pick(obs, actor))[0], actor(dmap.pick(changed, actor))[0])
+        assert same == (arch != "oracle"), arch
+
+
+@pytest.mark.parametrize("arch", list(dmap.ARCH_NETS))
+def test_one_forward_call_serves_a_batch(arch):
+    torch.manual_seed(0)
+    actor, critic = dmap.build_nets(arch, "ant")
+    obs = obs_batch("ant", b=4)
+    mean, log_std, _ = actor(dmap.pick(obs, actor))
+    assert mean.shape == log_std.shape == (4, 8)
+    assert log_std.min() >= dmap.LOG_STD_MIN and log_std.max() <= dmap.LOG_STD_MAX
+    for i in range(4):
+        row = {k: v[i:i + 1] for k, v in obs.items()}
+        torch.testing.assert_close(actor(dmap.pick(row, actor))[0], mean[i:i + 1], atol=1e-5, rtol=1e-5)
+    q = critic(dmap.pick(obs, critic), torch.tanh(mean))
+    assert q.shape == (2, 4) and not torch.equal(q[0], q[1])
+
+
+@pytest.mark.parametrize("arch", list(dmap.ARCH_NETS))
+def test_sac_losses_reach_every_parameter(arch):
+    torch.manual_seed(0)
+    sac = dmap.SAC(arch, "walker")
+    batch = dmap.random_batch("walker", 32, generator=torch.Generator().manual_seed(1))
+    critic_loss, td = sac.critic_loss(batch)
+    critic_loss.backward()
+    actor_loss, alpha_loss = sac.actor_alpha_loss(batch)
+    (actor_loss + alpha_loss).backward()
+    for name, p in list(sac.critic.named_parameters()) + list(sac.actor.named_parameters()):
+        if p.requires_grad:
+            assert p.grad is not None and p.grad.abs().sum() > 0, (arch, name)
+    assert sac.log_alpha.grad != 0 and td.shape == (32,)
+    if arch == "rma":  # the Oracle policy is frozen: only the adaptation module learns
+        assert all(p.grad is None for p in sac.actor.oracle.parameters())
+
+
+def test_sac_update_moves_target_by_tau():
+    torch.manual_seed(0)
+    sac = dmap.SAC("simple", "hopper")
+    target_before = [p.clone() for p in sac.critic_target.parameters()]
+    batch = dmap.random_batch("hopper", 64)
+    losses, _ = sac.update(batch)
+    assert all(torch.isfinite(v) for v in losses.values())
+    for before, target, online in zip(target_before, sac.critic_target.parameters(), sac.critic.parameters()):
+        torch.testing.assert_close(target, before + 0.005 * (online - before))
+    assert sac.log_alpha.exp() < 1.0  # alpha moved (entropy above target at the start)
