@@ -613,24 +613,29 @@ class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             "prev_action": gym.spaces.Box(-1.0, 1.0, (n_a,), np.float32),
             "history": gym.spaces.Box(-np.inf, np.inf, (n_s + n_a, T), np.float32),
         })
-        self._history = np.zeros((n_s + n_a, T), np.float32)
+        # A ring written twice (columns i and i + T), so the last T pairs are always one slice.
+        self._ring = np.zeros((n_s + n_a, 2 * T), np.float32)
+        self._i = 0
         self._state = self._prev = None
 
     def _obs(self):
-        return {"state": self._state.copy(), "prev_action": self._prev.copy(), "history": self._history.copy()}
+        return {"state": self._state.copy(), "prev_action": self._prev.copy(),
+                "history": self._ring[:, self._i:self._i + T].copy()}
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self._history[:] = 0.0
+        self._ring[:] = 0.0
+        self._i = 0
         self._state, self._prev = obs, np.zeros(self.action_space.shape, np.float32)
         return self._obs(), info
 
     def step(self, action):
         action = np.asarray(action, np.float32)
         obs, reward, terminated, truncated, info = self.env.step(action)
-        self._history[:, :-1] = self._history[:, 1:]
-        self._history[:self.n_s, -1] = self._state
-        self._history[self.n_s:, -1] = action
+        pair = np.concatenate([self._state, action])
+        self._ring[:, self._i] = pair
+        self._ring[:, self._i + T] = pair
+        self._i = (self._i + 1) % T
         self._state, self._prev = obs, action
         return self._obs(), reward, terminated, truncated, info
 
@@ -1132,35 +1137,37 @@ def render_table(table, fmt):
     raise DmapError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
 
 
-def bench_env(steps=3000, block=500):
+def bench_env(steps=3000, block=500, n_resets=20):
     """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
     lines = []
     for name in ENV_NAMES:
         ours, stock = make_env(name, sigma=0.1), gym.make(STOCK_IDS[name])
         acts = np.random.default_rng(0).uniform(-1, 1, (steps, ours.action_space.shape[0])).astype(np.float32)
-        clock = {"ours": [0.0, 0], "stock": [0.0, 0]}   # step seconds, steps
-        resets = {"ours": [], "stock": []}
-        for env, key in ((ours, "ours"), (stock, "stock")):
-            env.reset(seed=0)
+        envs = {"ours": ours, "stock": stock}
+        step_s, reset_s = {k: 0.0 for k in envs}, {k: 0.0 for k in envs}
+        for env in envs.values():
+            with _quiet_stdout():
+                env.reset(seed=0)
         for start in range(0, steps, block):   # alternate blocks: both see the same machine noise
-            for env, key in ((ours, "ours"), (stock, "stock")):
+            for key, env in envs.items():
                 for a in acts[start:start + block]:
                     t0 = time.perf_counter()
                     _, _, term, trunc, _ = env.step(a)
-                    clock[key][0] += time.perf_counter() - t0
-                    clock[key][1] += 1
+                    step_s[key] += time.perf_counter() - t0
                     if term or trunc:
-                        t0 = time.perf_counter()
                         env.reset()
-                        resets[key].append(time.perf_counter() - t0)
-        rate = {k: n / s for k, (s, n) in clock.items()}
-        ms = {k: 1e3 * float(np.mean(v)) if v else float("nan") for k, v in resets.items()}
+        for _ in range(n_resets):              # every reset of ours builds a new body
+            for key, env in envs.items():
+                t0 = time.perf_counter()
+                env.reset()
+                reset_s[key] += time.perf_counter() - t0
+        rate = {k: steps / v for k, v in step_s.items()}
+        ms = {k: 1e3 * v / n_resets for k, v in reset_s.items()}
         lines.append(f"env {name:12s} ours {rate['ours']:7.0f} steps/s  stock {rate['stock']:7.0f} steps/s  "
                      f"ratio {rate['ours'] / rate['stock']:.2f} (target >= 0.85)  "
-                     f"reset {ms['ours']:.1f} ms (stock {ms['stock']:.1f} ms, target <= 10 ms, "
-                     f"{len(resets['ours'])} resets)")
-        ours.close()
-        stock.close()
+                     f"reset {ms['ours']:.1f} ms (stock {ms['stock']:.1f} ms, target <= 10 ms)")
+        for env in envs.values():
+            env.close()
     return lines
 
 
