@@ -479,10 +479,10 @@ class MorphEnv:
         robot.initial_z = start_z + self._lift
         self.parts, self.jdict, self.ordered_joints, self.robot_body = robot.addToScene(
             client, self.stadium_scene.ground_plane_mjcf)
-        robot.calc_state()
+        state = robot.calc_state()
         self.potential = robot.calc_potential()  # no reward for the jump of the body's centre
         self.morphology = p
-        return robot.calc_state().astype(np.float32)
+        return state.astype(np.float32)
 
 
 
@@ -973,11 +973,13 @@ def random_batch(env_name, batch_size, device="cpu", generator=None):
     g = generator
 
     def obs():
-        return {"state": torch.randn(batch_size, n_s, generator=g), "prev_action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
+        return {"state": torch.randn(batch_size, n_s, generator=g),
+                "prev_action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
                 "history": torch.randn(batch_size, n_s + n_a, T, generator=g),
                 "morphology": torch.rand(batch_size, n_p, generator=g) - 0.5}
     batch = {"obs": obs(), "next_obs": obs(), "action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
-             "reward": torch.randn(batch_size, generator=g), "done": (torch.rand(batch_size, generator=g) < 0.05).float()}
+             "reward": torch.randn(batch_size, generator=g),
+             "done": (torch.rand(batch_size, generator=g) < 0.05).float()}
     return {k: ({kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device))
             for k, v in batch.items()}
 
