@@ -657,10 +657,11 @@ CONV = ((5, 4), (3, 1), (3, 1))  # (kernel, stride) per TCN layer: 30 -> 7 -> 5 
 CONV_FILTERS = 32
 
 
-def mlp(sizes, out_act=None):
+def mlp(sizes, out_act=None, layer=nn.Linear):
+    """Layers `layer(a, b)` between consecutive sizes, ReLU between them, out_act at the end."""
     layers = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(nn.Linear(a, b))
+        layers.append(layer(a, b))
         if i < len(sizes) - 2:
             layers.append(nn.ReLU())
     if out_act is not None:
@@ -682,12 +683,8 @@ class GroupLinear(nn.Module):
 
 
 def group_mlp(groups, sizes):
-    layers = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
-        layers.append(GroupLinear(groups, a, b))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+    """G independent MLPs of the same sizes, each layer one bmm over the group."""
+    return mlp(sizes, layer=lambda a, b: GroupLinear(groups, a, b))
 
 
 class TemporalConv(nn.Module):
@@ -724,6 +721,11 @@ def squash_head(out, n_a):
     return mean, log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
 
 
+def encoded_policy(policy, n_a, obs, z):
+    """The MLP policy of Oracle, TCN and RMA on (s_t, a_{t-1}, z) -> mean, log-std."""
+    return squash_head(policy(torch.cat([obs["state"], obs["prev_action"], z], -1)), n_a)
+
+
 class SimpleActor(nn.Module):
     inputs = ("state",)
 
@@ -747,7 +749,7 @@ class OracleActor(nn.Module):
         self.policy = mlp([n_s + n_a + N_Z, 128, 128, 2 * n_a])
 
     def act_from(self, obs, z):
-        return squash_head(self.policy(torch.cat([obs["state"], obs["prev_action"], z], -1)), self.n_a)
+        return encoded_policy(self.policy, self.n_a, obs, z)
 
     def forward(self, obs):
         z = self.encoder(obs["morphology"])
@@ -778,8 +780,7 @@ class TCNActor(nn.Module):
 
     def forward(self, obs):
         z = self.encoder(obs["history"])
-        out = self.policy(torch.cat([obs["state"], obs["prev_action"], z], -1))
-        return (*squash_head(out, self.n_a), {"z": z})
+        return (*encoded_policy(self.policy, self.n_a, obs, z), {"z": z})
 
 
 class RMAActor(nn.Module):
@@ -900,8 +901,9 @@ SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "ini
 
 def squashed_sample(mean, log_std):
     """a = tanh(u), u ~ N(mean, std), and log pi(a) with the tanh change of variables."""
-    u = mean + log_std.exp() * torch.randn_like(mean)
-    log_prob = (-0.5 * ((u - mean) / log_std.exp()) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+    eps = torch.randn_like(mean)
+    u = mean + log_std.exp() * eps
+    log_prob = (-0.5 * eps ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
     log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)  # log(1 - tanh(u)^2)
     return torch.tanh(u), log_prob
 
