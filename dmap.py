@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import functools
 import hashlib
+import io
 import json
 import math
 import os
+import signal
+import subprocess
 import sys
 import tempfile
 import time
@@ -44,9 +48,12 @@ ARCH_LABELS = {"simple": "Simple", "oracle": "Oracle", "tcn": "TCN", "rma": "RMA
 ENV_LABELS = {"ant": "Ant", "half_cheetah": "Half Cheetah", "walker": "Walker", "hopper": "Hopper"}
 # Budgets (SPEC §4); every value can be overridden by a flag of `train`.
 PROFILES = {
-    "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2},
-    "quick": {"env_steps": 200_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2},
-    "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2},
+    "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2, "buffer_size": 4000,
+              "log_every": 100, "checkpoint_every": 200},
+    "quick": {"env_steps": 200_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
+              "log_every": 2000, "checkpoint_every": 10_000},
+    "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2,
+              "log_every": 10_000, "checkpoint_every": 100_000},
 }
 
 
@@ -688,25 +695,22 @@ def group_mlp(groups, sizes):
 
 
 class TemporalConv(nn.Module):
-    """The TCN stack (32 filters, k [5, 3, 3], s [4, 1, 1], no padding) as unfold + matmul.
+    """The TCN stack: Conv1d with 32 filters, k [5, 3, 3], s [4, 1, 1], no padding, ReLU.
 
-    x (N, T, c_in) channels-last -> (N, 3 * 32). Same weights and count as nn.Conv1d; the
-    unfold view feeds one matmul per layer, which is faster than Conv1d for many short rows.
+    x (N, c_in, T) -> (N, 32 * 3). oneDNN's conv beats unfold + matmul here (bench --what update).
     """
 
     def __init__(self, c_in):
         super().__init__()
-        self.layers = nn.ModuleList()
-        for k, _ in CONV:
-            self.layers.append(nn.Linear(k * c_in, CONV_FILTERS))
+        layers = []
+        for k, stride in CONV:
+            layers += [nn.Conv1d(c_in, CONV_FILTERS, k, stride), nn.ReLU()]
             c_in = CONV_FILTERS
+        self.net = nn.Sequential(*layers, nn.Flatten())
         self.out_len = conv_out_len(T)
 
     def forward(self, x):
-        for (k, stride), layer in zip(CONV, self.layers):
-            x = x.unfold(1, k, stride)                       # (N, L, c, k): weights are (c, k)-major
-            x = torch.relu(layer(x.reshape(x.shape[0], x.shape[1], -1)))
-        return x.reshape(x.shape[0], -1)
+        return self.net(x)
 
 
 def conv_out_len(length):
@@ -766,7 +770,7 @@ class TCNEncoder(nn.Module):
         self.out = nn.Linear(CONV_FILTERS * self.conv.out_len, N_Z)
 
     def forward(self, history):                              # (B, C, T)
-        return self.out(self.conv(self.step(history.transpose(1, 2))))
+        return self.out(self.conv(self.step(history.transpose(1, 2)).transpose(1, 2)))
 
 
 class TCNActor(nn.Module):
@@ -821,7 +825,7 @@ class DMAPActor(nn.Module):
     def attention(self, history):
         """K (B, C, N_A), columns summing to 1 over channels, and E = K^T V (B, N_A, N_V)."""
         b, c, t = history.shape
-        f = self.features(self.conv(history.reshape(b * c, t, 1))).reshape(b, c, -1)
+        f = self.features(self.conv(history.reshape(b * c, 1, t))).reshape(b, c, -1)
         K = torch.softmax(self.key(f), dim=1)
         return K, K.transpose(1, 2) @ self.value(f)
 
@@ -984,6 +988,494 @@ def random_batch(env_name, batch_size, device="cpu", generator=None):
              "done": (torch.rand(batch_size, generator=g) < 0.05).float()}
     return {k: ({kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device))
             for k, v in batch.items()}
+
+
+# =============================================================================================
+# 6. Replay and training
+# Owns the replay buffer (histories gathered by index), the env workers and `train`: one
+# resumable SAC run that writes one artifact cell (SPEC §4-5). Uses sections 1-5.
+# =============================================================================================
+
+REPLAY_SIZE = {"ant": 1_000_000, "half_cheetah": 300_000, "walker": 300_000, "hopper": 300_000}
+PRIORITIZED = {"ant": False, "half_cheetah": True, "walker": True, "hopper": True}
+PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
+TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
+NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not change the result
+
+
+class SumTree:
+    """Priorities in a binary sum tree (float64, on the replay's device); batched O(log n) ops."""
+
+    def __init__(self, n, device):
+        self.depth = max(1, (n - 1).bit_length())
+        self.size = 1 << self.depth
+        self.tree = torch.zeros(2 * self.size, dtype=torch.float64, device=device)
+
+    def total(self):
+        return self.tree[1]
+
+    def leaves(self, idx):
+        return self.tree[idx + self.size]
+
+    def set(self, idx, value):
+        i = idx + self.size
+        self.tree[i] = value
+        for _ in range(self.depth):
+            i = i // 2
+            self.tree[i] = self.tree[2 * i] + self.tree[2 * i + 1]
+
+    def find(self, u):
+        """The leaf where the running sum of priorities passes u, never a zero-priority leaf."""
+        i = torch.ones_like(u, dtype=torch.long)
+        for _ in range(self.depth):
+            left = self.tree[2 * i]
+            right = (u >= left) & (self.tree[2 * i + 1] > 0)
+            u = torch.where(right, u - left, u)
+            i = 2 * i + right
+        return i - self.size
+
+
+class Replay:
+    """Each transition stored once, one stream per env worker; H(t) gathered by index (SPEC §4).
+
+    Slot j of stream e holds the pair (s_j, a_j), r_j, s'_j, terminated_j, the body p_j and
+    k_j, the steps since its episode began. H at j is the pairs j-T..j-1 of that stream, zero
+    where the distance exceeds k_j (before the episode began); H at j+1 is the pairs j-T+1..j.
+    A slot is sampled only while the T slots before it still hold its history.
+    """
+
+    def __init__(self, env_name, n_envs, capacity, prioritized, device="cpu"):
+        n_s, n_a, n_p = env_dims(env_name)
+        self.n_s, self.n_envs, self.cap, self.device = n_s, n_envs, capacity // n_envs, torch.device(device)
+        if self.cap <= 2 * T:
+            raise DmapError(f"buffer_size {capacity} is too small for {n_envs} envs: give at least "
+                            f"{(2 * T + 1) * n_envs}")
+        shapes = {"pair": (n_s + n_a,), "next_state": (n_s,), "reward": (), "terminated": (),
+                  "morphology": (n_p,), "k": ()}
+        self.data = {key: torch.zeros((n_envs, self.cap) + shape, device=self.device,
+                                      dtype=torch.int32 if key == "k" else torch.float32)
+                     for key, shape in shapes.items()}
+        self.n = 0  # transitions written per stream (the streams advance in lockstep)
+        self.tree = SumTree(n_envs * self.cap, self.device) if prioritized else None
+        self.max_priority = 1.0
+
+    def nbytes(self):
+        tree = 0 if self.tree is None else self.tree.tree.numel() * 8
+        return sum(v.numel() * v.element_size() for v in self.data.values()) + tree
+
+    def add(self, state, action, reward, next_state, terminated, morphology, k):
+        """One step of every env stream (arrays with a leading n_envs axis)."""
+        slot = self.n % self.cap
+        rows = {"pair": np.concatenate([state, action], 1), "next_state": next_state, "reward": reward,
+                "terminated": terminated, "morphology": morphology, "k": k}
+        for key, value in rows.items():
+            self.data[key][:, slot] = torch.as_tensor(np.asarray(value), device=self.device).to(self.data[key].dtype)
+        if self.tree is not None:
+            streams = torch.arange(self.n_envs, device=self.device) * self.cap
+            self.tree.set(streams + slot, self.max_priority)
+            retired = self.n - self.cap + T          # its history is about to be overwritten
+            if retired >= 0:
+                self.tree.set(streams + retired % self.cap, 0.0)
+        self.n += 1
+
+    def sample(self, batch_size):
+        """(slots, batch, importance weights or None); uses torch's global RNG on the device."""
+        lo = max(0, self.n - self.cap + T)
+        if self.tree is None:
+            j = torch.randint(lo, self.n, (batch_size,), device=self.device) % self.cap
+            e = torch.randint(self.n_envs, (batch_size,), device=self.device)
+            slots, weights = e * self.cap + j, None
+        else:
+            total = self.tree.total()
+            slots = self.tree.find(torch.rand(batch_size, dtype=torch.float64, device=self.device) * total)
+            prob = self.tree.leaves(slots) / total
+            weights = (self.n_envs * (self.n - lo) * prob) ** -PER_BETA
+            weights = (weights / weights.max()).float()
+        return slots, self.gather(slots), weights
+
+    def gather(self, slots):
+        """The SAC batch (section 5) at these slots, histories included."""
+        e, j = slots // self.cap, slots % self.cap
+        d = torch.arange(T, -1, -1, device=self.device)                       # T..0 steps back
+        valid = d <= self.data["k"][e, j, None]                                 # (B, T + 1)
+        pairs = self.data["pair"][e[:, None], (j[:, None] - d) % self.cap]      # (B, T + 1, C)
+        pairs = torch.where(valid[..., None], pairs, 0.0)
+        n_s, p = self.n_s, self.data["morphology"][e, j]
+        action = pairs[:, -1, n_s:]
+        return {"obs": {"state": pairs[:, -1, :n_s], "prev_action": pairs[:, -2, n_s:],
+                        "history": pairs[:, :T].transpose(1, 2), "morphology": p},
+                "next_obs": {"state": self.data["next_state"][e, j], "prev_action": action,
+                             "history": pairs[:, 1:].transpose(1, 2), "morphology": p},
+                "action": action, "reward": self.data["reward"][e, j], "done": self.data["terminated"][e, j]}
+
+    def update_priorities(self, slots, td):
+        priority = (td.double() + PER_EPS) ** PER_ALPHA
+        self.tree.set(slots, priority)
+        self.max_priority = max(self.max_priority, float(priority.max()))
+
+    def state_dict(self):
+        filled = min(self.n, self.cap)
+        return {"n": self.n, "max_priority": self.max_priority,
+                "data": {k: v[:, :filled].cpu().clone() for k, v in self.data.items()},
+                "tree": None if self.tree is None else self.tree.tree.cpu().clone()}
+
+    def load_state_dict(self, state):
+        self.n, self.max_priority = state["n"], state["max_priority"]
+        for key, value in state["data"].items():
+            self.data[key][:, :value.shape[1]] = value.to(self.device)
+        if self.tree is not None:
+            self.tree.tree.copy_(state["tree"].to(self.device))
+
+
+# --- Env workers ------------------------------------------------------------------------------
+
+def _worker_env(env_name, sigma):
+    """Runs in each worker process: Ctrl-C reaches only the trainer, which checkpoints and stops us."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    return make_env(env_name, sigma)
+
+
+class Rollout:
+    """n_envs envs stepping in worker processes; tracks each stream's body, k and return."""
+
+    def __init__(self, env_name, sigma, n_envs, seed):
+        fns = [functools.partial(_worker_env, env_name, sigma)] * n_envs
+        self.envs = gym.vector.AsyncVectorEnv(fns, context="fork",
+                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        self.obs, info = self.envs.reset(seed=seed)
+        self.morphology = info["morphology"].astype(np.float32)
+        self.k = np.zeros(n_envs, np.int32)
+        self.ep_return = np.zeros(n_envs)
+
+    def obs_tensors(self, device):
+        obs = dict(self.obs, morphology=self.morphology)
+        return {key: torch.as_tensor(value, device=device) for key, value in obs.items()}
+
+    def step(self, action, replay, work=None):
+        """Step every env with `action` while `work()` runs here; store and return finished returns."""
+        self.envs.step_async(action)
+        if work is not None:
+            work()
+        obs, reward, terminated, truncated, info = self.envs.step_wait()
+        ended = terminated | truncated
+        next_state = obs["state"].copy()
+        if ended.any():
+            next_state[ended] = np.stack([o["state"] for o in info["final_obs"][ended]])
+        replay.add(self.obs["state"], action, reward, next_state, terminated, self.morphology, self.k)
+        self.ep_return += reward
+        finished = self.ep_return[ended].tolist()
+        self.ep_return[ended], self.k = 0.0, np.where(ended, 0, self.k + 1).astype(np.int32)
+        self.obs, self.morphology = obs, info["morphology"].astype(np.float32)
+        return finished
+
+    def close(self):
+        self.envs.close()
+
+
+# --- One training run -------------------------------------------------------------------------
+
+def check_positive(name, value, integer=True):
+    if value is None or value <= 0 or (integer and int(value) != value):
+        raise DmapError(f"{name} must be a positive {'integer' if integer else 'number'}, got {value}")
+    return value
+
+
+def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
+    """Everything that determines a cell's result, validated (SPEC §8); None overrides are ignored."""
+    check_env_name(env_name)
+    if arch not in TRAINABLE:
+        hint = ": it is a DMAP cell evaluated by `python dmap.py ablate`" if arch == "dmap-ne" else ""
+        raise DmapError(f"arch {arch!r} cannot be trained{hint}; choose from {', '.join(TRAINABLE)}")
+    if profile not in PROFILES:
+        raise DmapError(f"unknown profile {profile!r}: choose from {', '.join(PROFILES)}")
+    if not isinstance(seed, int) or seed < 0:
+        raise DmapError(f"seed must be a non-negative integer, got {seed}")
+    cfg = {"env": env_name, "arch": arch, "sigma": check_sigma(sigma), "seed": seed, "profile": profile,
+           "buffer_size": REPLAY_SIZE[env_name], "prioritized": PRIORITIZED[env_name], **SAC_HPARAMS,
+           **PROFILES[profile]}
+    unknown = set(overrides) - set(cfg)
+    if unknown:
+        raise DmapError(f"unknown config keys {sorted(unknown)}")
+    cfg.update({k: v for k, v in overrides.items() if v is not None})
+    for key in ("env_steps", "num_envs", "buffer_size", "batch_size", "log_every", "checkpoint_every"):
+        check_positive(key, cfg[key])
+    for key in ("utd", "lr", "tau"):
+        check_positive(key, cfg[key], integer=False)
+    if cfg["learning_starts"] < 0:
+        raise DmapError(f"learning_starts must be >= 0, got {cfg['learning_starts']}")
+    return cfg
+
+
+def config_diff(stored, wanted):
+    keys = (set(stored) | set(wanted)) - set(NOT_IN_CONFIG_IDENTITY)
+    return sorted(k for k in keys if stored.get(k) != wanted.get(k))
+
+
+def _torch_load(path):
+    """torch.load of our own files; a truncated or foreign file is one clear error."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001  (zip, pickle and OS errors all mean the same here)
+        raise DmapError(f"{path} is corrupt or truncated ({type(e).__name__}): delete it and rerun "
+                        "(a checkpoint restarts its cell from scratch)") from None
+
+
+def save_torch_atomic(path, obj):
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomic(path, buffer.getvalue())
+    return hashlib.sha256(buffer.getvalue()).hexdigest()
+
+
+def cell_status(d, cfg):
+    """'done', 'resume' or 'new'; a stored config that differs from cfg is refused."""
+    for name, stored in (("config.json", d / "config.json"), ("checkpoint.pt", d / "checkpoint.pt")):
+        if not stored.exists():
+            continue
+        old = json.loads(stored.read_text()) if name == "config.json" else _torch_load(stored)["config"]
+        diff = config_diff(old, cfg)
+        if diff:
+            shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {cfg.get(k)!r}" for k in diff)
+            raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
+        if name == "config.json" and (d / "meta.json").exists():
+            return "done"
+    return "resume" if (d / "checkpoint.pt").exists() else "new"
+
+
+def pick_device(device):
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise DmapError("--device cuda: no CUDA device is visible to torch (use --device cpu)")
+    return device
+
+
+def _env_seed(seed, step):
+    """The workers' reset seed at (re)start: a fresh stream per resume, the same for a rerun."""
+    return int(np.random.SeedSequence((seed, step)).generate_state(1)[0])
+
+
+class Interrupted(Exception):
+    """SIGINT/SIGTERM reached the trainer: the checkpoint was written; rerun to resume."""
+
+
+@contextlib.contextmanager
+def _stop_signals():
+    """Turn SIGINT/SIGTERM into a flag the loop reads between steps (a checkpoint, then exit)."""
+    flag = {"signal": None}
+
+    def handler(signum, frame):
+        flag["signal"] = signum
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield flag
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+CURVE_COLUMNS = ("env_step", "wall_s", "updates", "episodes", "train_return", "alpha", "critic_loss",
+                 "actor_loss")
+
+
+def curve_csv(rows):
+    lines = [",".join(CURVE_COLUMNS)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c])
+                                                  for c in CURVE_COLUMNS) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _sac_state(sac):
+    return {"actor": sac.actor.state_dict(), "critic": sac.critic.state_dict(),
+            "critic_target": sac.critic_target.state_dict(), "log_alpha": sac.log_alpha.detach().cpu(),
+            "actor_opt": sac.actor_opt.state_dict(), "critic_opt": sac.critic_opt.state_dict(),
+            "alpha_opt": sac.alpha_opt.state_dict()}
+
+
+def _load_sac_state(sac, state):
+    for key in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
+        getattr(sac, key).load_state_dict(state[key])
+    with torch.no_grad():
+        sac.log_alpha.copy_(state["log_alpha"])
+
+
+def _rng_state(rng):
+    state = {"torch": torch.get_rng_state(), "numpy": rng.bit_generator.state}
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def _set_rng_state(rng, state):
+    torch.set_rng_state(state["torch"])
+    rng.bit_generator.state = state["numpy"]
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def run_meta(cfg, extra):
+    """Versions, commit, host and budget of a run (meta.json)."""
+    import platform
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10).stdout.strip() or None
+        dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", "dmap.py"],
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = None, None
+    import pybullet
+    return {"profile": cfg["profile"], "git_commit": commit, "dmap_py_modified": dirty,
+            "host": platform.node(), "cpu": platform.processor() or platform.machine(),
+            "versions": {"python": platform.python_version(), "torch": torch.__version__,
+                         "numpy": np.__version__, "gymnasium": gym.__version__,
+                         "pybullet": pybullet.getAPIVersion()},
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra}
+
+
+def _progress(enabled, length, label):
+    if not enabled:
+        return contextlib.nullcontext(None)
+    return click.progressbar(length=length, label=label, show_eta=True, show_pos=True, file=sys.stderr,
+                             item_show_func=lambda info: info)
+
+
+def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
+    """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
+    d = cell_dir(root, cfg["env"], cfg["arch"], cfg["sigma"], cfg["seed"])
+    status = "new" if force else cell_status(d, cfg)
+    if status == "done":
+        log(f"{d}: already trained with this config, skipped (--force retrains)")
+        return d
+    if cfg["arch"] == "rma":
+        return train_rma(cfg, root, device, threads, force, progress, log)
+    device = pick_device(device)
+    torch.set_num_threads(check_positive("threads", threads))
+    torch.manual_seed(cfg["seed"])
+    rng = np.random.default_rng(cfg["seed"])
+    sac = SAC(cfg["arch"], cfg["env"], device, {k: cfg[k] for k in SAC_HPARAMS})
+    replay = Replay(cfg["env"], cfg["num_envs"], cfg["buffer_size"], cfg["prioritized"], device)
+    run = {"step": 0, "updates": 0, "credit": 0.0, "wall_s": 0.0, "episodes": 0, "recent": [], "curve": []}
+    ckpt_path = d / "checkpoint.pt"
+    if status == "resume":
+        ckpt = _torch_load(ckpt_path)
+        _load_sac_state(sac, ckpt["sac"])
+        replay.load_state_dict(ckpt["replay"])
+        _set_rng_state(rng, ckpt["rng"])
+        run = ckpt["run"]
+        log(f"{d}: resuming at env step {run['step']} ({run['updates']} updates)")
+    raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated",
+                                                      "morphology")) * 4 + 4
+    log(f"replay: {replay.cap * replay.n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
+        f"({replay.nbytes() / (replay.cap * replay.n_envs) / raw:.2f}x the raw transition size), "
+        f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s)")
+    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], run["step"]))
+    sums = {"n": 0, "critic_loss": 0.0, "actor_loss": 0.0}
+    n_a = env_dims(cfg["env"])[1]
+
+    def save_checkpoint():
+        write_atomic(d / "curve.csv", curve_csv(run["curve"]))
+        save_torch_atomic(ckpt_path, {"config": cfg, "run": run, "sac": _sac_state(sac),
+                                      "replay": replay.state_dict(), "rng": _rng_state(rng)})
+
+    def learn(n_updates):
+        for _ in range(n_updates):
+            slots, batch, weights = replay.sample(cfg["batch_size"])
+            losses, td = sac.update(batch, weights)
+            if replay.tree is not None:
+                replay.update_priorities(slots, td)
+            loss = losses["critic_loss"] + losses["actor_loss"]
+            if not torch.isfinite(loss):
+                raise DmapError(f"the SAC loss became {float(loss)} at env step {run['step']} (update "
+                                f"{run['updates']}): stopped; the last good checkpoint {ckpt_path} is kept")
+            sums["n"] += 1
+            sums["critic_loss"] += float(losses["critic_loss"])
+            sums["actor_loss"] += float(losses["actor_loss"])
+            run["updates"] += 1
+
+    def log_row():
+        n = max(sums["n"], 1)
+        recent = run["recent"][-10:]
+        run["curve"].append({"env_step": run["step"], "wall_s": round(run["wall_s"], 3), "updates": run["updates"],
+                             "episodes": run["episodes"], "train_return": float(np.mean(recent)) if recent else float("nan"),
+                             "alpha": float(sac.log_alpha.detach().exp()),
+                             "critic_loss": sums["critic_loss"] / n if sums["n"] else float("nan"),
+                             "actor_loss": sums["actor_loss"] / n if sums["n"] else float("nan")})
+        sums.update(n=0, critic_loss=0.0, actor_loss=0.0)
+
+    label = f"{cfg['env']}/{cfg['arch']}/sigma{cfg['sigma']}/seed{cfg['seed']}"
+    try:
+        with _stop_signals() as stop, _progress(progress, cfg["env_steps"], label) as bar:
+            if bar is not None:
+                bar.update(run["step"])
+            t_start, step_start = time.perf_counter(), run["step"]
+            last_ckpt, last_log = run["step"], run["step"]
+            while run["step"] < cfg["env_steps"]:
+                t0 = time.perf_counter()
+                if run["step"] < cfg["learning_starts"]:
+                    action = rng.uniform(-1, 1, (cfg["num_envs"], n_a)).astype(np.float32)
+                else:
+                    with torch.no_grad():
+                        mean, log_std, _ = sac.actor(pick(rollout.obs_tensors(device), sac.actor))
+                        action = squashed_sample(mean, log_std)[0].cpu().numpy()
+                    run["credit"] += cfg["utd"] * cfg["num_envs"]
+                n_updates = int(run["credit"])
+                run["credit"] -= n_updates
+                finished = rollout.step(action, replay, work=lambda: learn(n_updates))
+                run["step"] += cfg["num_envs"]
+                run["episodes"] += len(finished)
+                run["recent"] = (run["recent"] + finished)[-10:]
+                run["wall_s"] += time.perf_counter() - t0
+                if run["step"] - last_log >= cfg["log_every"] or run["step"] >= cfg["env_steps"]:
+                    log_row()
+                    last_log = run["step"]
+                if bar is not None:
+                    rate = (run["step"] - step_start) / (time.perf_counter() - t_start)
+                    ret = run["recent"][-1] if run["recent"] else float("nan")
+                    bar.update(cfg["num_envs"], f"{rate:.0f} steps/s, return {ret:.0f}")
+                if stop["signal"] is not None:
+                    save_checkpoint()
+                    raise Interrupted(f"{label}: stopped by signal {stop['signal']} at env step {run['step']}; "
+                                      f"checkpoint written, rerun the same command to resume")
+                if run["step"] - last_ckpt >= cfg["checkpoint_every"]:
+                    save_checkpoint()
+                    last_ckpt = run["step"]
+    finally:
+        rollout.close()
+    finish_cell(d, cfg, sac.actor, run, device, threads, replay_bytes=replay.nbytes())
+    ckpt_path.unlink(missing_ok=True)
+    log(f"{d}: trained {run['step']} env steps, {run['updates']} updates in {run['wall_s']:.0f} s")
+    return d
+
+
+def train_rma(cfg, root, device, threads, force, progress, log):
+    raise DmapError("RMA phase 2 is not implemented yet")
+
+
+def finish_cell(d, cfg, actor, run, device, threads, **extra):
+    """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done)."""
+    sha = save_torch_atomic(d / "policy.pt", {"config": cfg, "actor": actor.state_dict()})
+    write_atomic(d / "config.json", json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+    write_atomic(d / "curve.csv", curve_csv(run["curve"]))
+    meta = run_meta(cfg, {"env_steps": run["step"], "updates": run["updates"], "wall_s": round(run["wall_s"], 1),
+                          "device": device, "threads": threads, "policy_sha256": sha, **extra})
+    write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
+
+
+def load_policy(d, ablate=False):
+    """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
+    d = Path(d)
+    for name in ("policy.pt", "meta.json"):
+        if not (d / name).exists():
+            raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
+    meta = json.loads((d / "meta.json").read_text())
+    if hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() != meta.get("policy_sha256"):
+        raise DmapError(f"{d / 'policy.pt'} does not match the checksum in meta.json (corrupt or "
+                        "replaced): retrain the cell with --force")
+    state = _torch_load(d / "policy.pt")
+    cfg = state["config"]
+    actor, _ = build_nets(cfg["arch"], cfg["env"])
+    actor.load_state_dict(state["actor"])
+    return actor.eval().requires_grad_(False), cfg
 
 
 # =============================================================================================
@@ -1239,6 +1731,9 @@ class Cli(click.Group):
             return super().invoke(ctx)
         except DmapError as e:
             raise click.ClickException(str(e)) from None
+        except Interrupted as e:
+            click.echo(str(e), err=True)
+            ctx.exit(130)
 
 
 def _list(text, cast, allowed=None, what="value"):
@@ -1281,6 +1776,35 @@ def testsets(force):
     """
     for path in write_testsets(force=force):
         click.echo(f"wrote {path.relative_to(ROOT)}")
+
+
+DEFAULT_THREADS = 1  # torch threads of a trainer; the env workers take the other cores
+
+
+@cli.command("train")
+@click.option("--env", "env_name", required=True, help=f"One of {', '.join(ENV_NAMES)}.")
+@click.option("--arch", required=True, help=f"One of {', '.join(TRAINABLE)}.")
+@click.option("--sigma", type=float, default=0.1, show_default=True, help="Training perturbation sigma.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
+@click.option("--env-steps", type=int, help="Override the profile's env steps.")
+@click.option("--utd", type=float, help="Gradient updates per env step.")
+@click.option("--learning-starts", type=int, help="Uniform random env steps before learning.")
+@click.option("--num-envs", type=int, help="Env worker processes.")
+@click.option("--buffer-size", type=int, help="Replay capacity (transitions).")
+@click.option("--log-every", type=int, help="Env steps between curve.csv rows.")
+@click.option("--checkpoint-every", type=int, help="Env steps between checkpoints.")
+@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@click.option("--threads", type=int, default=DEFAULT_THREADS, show_default=True, help="Torch threads.")
+@click.option("--force", is_flag=True, help="Retrain even if the cell exists (or has another config).")
+@ARTIFACTS_OPTION
+def train_command(env_name, arch, sigma, seed, profile, device, threads, force, artifacts, **overrides):
+    """Train one cell with SAC; resumes from its checkpoint, skips it when done.
+
+    Example: python dmap.py train --env hopper --arch dmap --sigma 0.3 --seed 0 --profile quick
+    """
+    cfg = train_config(env_name, arch, sigma, seed, profile, **overrides)
+    train(cfg, artifacts, device=device, threads=threads, force=force, log=click.echo)
 
 
 @cli.command()
