@@ -517,9 +517,10 @@ for _name, _cls in ENV_CLASSES.items():
                      kwargs={"sigma": 0.1})
 
 
-def make_env(env_name, sigma=0.1, history=True):
+def make_env(env_name, sigma=0.1, history=True, max_episode_steps=MAX_EPISODE_STEPS):
     """The registered env (1000-step limit), wrapped to give (s_t, a_{t-1}, H(t)) if history."""
-    env = gym.make(GYM_IDS[check_env_name(env_name)], sigma=check_sigma(sigma))
+    env = gym.make(GYM_IDS[check_env_name(env_name)], sigma=check_sigma(sigma),
+                   max_episode_steps=max_episode_steps)
     return HistoryWrapper(env) if history else env
 
 
@@ -1000,6 +1001,11 @@ REPLAY_SIZE = {"ant": 1_000_000, "half_cheetah": 300_000, "walker": 300_000, "ho
 PRIORITIZED = {"ant": False, "half_cheetah": True, "walker": True, "hopper": True}
 PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
 TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
+# RMA phase 2 (SPEC §3, ref): rounds x episodes gathered by the student, epochs over the growing set.
+RMA_HPARAMS = {"rma_lr": 1e-3, "rma_batch_size": 32}
+RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
+                "quick": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
+                "paper": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000}}
 NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not change the result
 
 
@@ -1129,18 +1135,18 @@ class Replay:
 
 # --- Env workers ------------------------------------------------------------------------------
 
-def _worker_env(env_name, sigma):
+def _worker_env(env_name, sigma, max_episode_steps):
     """Runs in each worker process: Ctrl-C reaches only the trainer, which checkpoints and stops us."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_DFL)
-    return make_env(env_name, sigma)
+    return make_env(env_name, sigma, max_episode_steps=max_episode_steps)
 
 
 class Rollout:
     """n_envs envs stepping in worker processes; tracks each stream's body, k and return."""
 
-    def __init__(self, env_name, sigma, n_envs, seed):
-        fns = [functools.partial(_worker_env, env_name, sigma)] * n_envs
+    def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS):
+        fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps)] * n_envs
         self.envs = gym.vector.AsyncVectorEnv(fns, context="fork",
                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         self.obs, info = self.envs.reset(seed=seed)
@@ -1193,7 +1199,7 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
         raise DmapError(f"seed must be a non-negative integer, got {seed}")
     cfg = {"env": env_name, "arch": arch, "sigma": check_sigma(sigma), "seed": seed, "profile": profile,
            "buffer_size": REPLAY_SIZE[env_name], "prioritized": PRIORITIZED[env_name], **SAC_HPARAMS,
-           **PROFILES[profile]}
+           **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch == "rma" else {})}
     unknown = set(overrides) - set(cfg)
     if unknown:
         raise DmapError(f"unknown config keys {sorted(unknown)}")
@@ -1239,6 +1245,7 @@ def cell_status(d, cfg):
             shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {cfg.get(k)!r}" for k in diff)
             raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
         if name == "config.json" and (d / "meta.json").exists():
+            check_policy_file(d)
             return "done"
     return "resume" if (d / "checkpoint.pt").exists() else "new"
 
@@ -1280,8 +1287,10 @@ CURVE_COLUMNS = ("env_step", "wall_s", "updates", "episodes", "train_return", "a
 
 
 def curve_csv(rows):
-    lines = [",".join(CURVE_COLUMNS)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c])
-                                                  for c in CURVE_COLUMNS) for r in rows]
+    """SAC rows have CURVE_COLUMNS; RMA phase 2 rows have their own (one per round)."""
+    columns = tuple(rows[0]) if rows else CURVE_COLUMNS
+    lines = [",".join(columns)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c])
+                                            for c in columns) for r in rows]
     return "\n".join(lines) + "\n"
 
 
@@ -1333,7 +1342,8 @@ def run_meta(cfg, extra):
 
 
 def _progress(enabled, length, label):
-    if not enabled:
+    """A progress bar on a terminal; elsewhere (logs, pipes) the loop prints a line per curve row."""
+    if not (enabled and sys.stderr.isatty()):
         return contextlib.nullcontext(None)
     return click.progressbar(length=length, label=label, show_eta=True, show_pos=True, file=sys.stderr,
                              item_show_func=lambda info: info)
@@ -1402,13 +1412,15 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
                              "actor_loss": sums["actor_loss"] / n if sums["n"] else float("nan")})
         sums.update(n=0, critic_loss=0.0, actor_loss=0.0)
 
+    def crossed(step, every):  # rows and checkpoints at multiples of `every`, across resumes too
+        return step // every > (step - cfg["num_envs"]) // every
+
     label = f"{cfg['env']}/{cfg['arch']}/sigma{cfg['sigma']}/seed{cfg['seed']}"
     try:
         with _stop_signals() as stop, _progress(progress, cfg["env_steps"], label) as bar:
             if bar is not None:
                 bar.update(run["step"])
             t_start, step_start = time.perf_counter(), run["step"]
-            last_ckpt, last_log = run["step"], run["step"]
             while run["step"] < cfg["env_steps"]:
                 t0 = time.perf_counter()
                 if run["step"] < cfg["learning_starts"]:
@@ -1425,20 +1437,20 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
                 run["episodes"] += len(finished)
                 run["recent"] = (run["recent"] + finished)[-10:]
                 run["wall_s"] += time.perf_counter() - t0
-                if run["step"] - last_log >= cfg["log_every"] or run["step"] >= cfg["env_steps"]:
+                rate = (run["step"] - step_start) / (time.perf_counter() - t_start)
+                status = f"{rate:.0f} steps/s, return {run['recent'][-1] if run['recent'] else float('nan'):.0f}"
+                if crossed(run["step"], cfg["log_every"]) or run["step"] >= cfg["env_steps"]:
                     log_row()
-                    last_log = run["step"]
+                    if progress and bar is None:
+                        log(f"{label}: step {run['step']}/{cfg['env_steps']}, {run['updates']} updates, {status}")
                 if bar is not None:
-                    rate = (run["step"] - step_start) / (time.perf_counter() - t_start)
-                    ret = run["recent"][-1] if run["recent"] else float("nan")
-                    bar.update(cfg["num_envs"], f"{rate:.0f} steps/s, return {ret:.0f}")
+                    bar.update(cfg["num_envs"], status)
                 if stop["signal"] is not None:
                     save_checkpoint()
                     raise Interrupted(f"{label}: stopped by signal {stop['signal']} at env step {run['step']}; "
                                       f"checkpoint written, rerun the same command to resume")
-                if run["step"] - last_ckpt >= cfg["checkpoint_every"]:
+                if crossed(run["step"], cfg["checkpoint_every"]):
                     save_checkpoint()
-                    last_ckpt = run["step"]
     finally:
         rollout.close()
     finish_cell(d, cfg, sac.actor, run, device, threads, replay_bytes=replay.nbytes())
@@ -1448,7 +1460,68 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
 
 
 def train_rma(cfg, root, device, threads, force, progress, log):
-    raise DmapError("RMA phase 2 is not implemented yet")
+    """RMA phase 2 (SPEC §3): regress a TCN adapter onto the frozen Oracle's z(p), on histories
+    the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first."""
+    device = pick_device(device)
+    torch.set_num_threads(check_positive("threads", threads))
+    torch.manual_seed(cfg["seed"])
+    d = cell_dir(root, cfg["env"], "rma", cfg["sigma"], cfg["seed"])
+    oracle_cfg = {k: v for k, v in cfg.items() if not k.startswith("rma_")} | {"arch": "oracle"}
+    oracle_dir = cell_dir(root, cfg["env"], "oracle", cfg["sigma"], cfg["seed"])
+    if cell_status(oracle_dir, oracle_cfg) != "done":
+        log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
+        train(oracle_cfg, root, device, threads, False, progress, log)
+    oracle, _ = load_policy(oracle_dir)
+    actor = RMAActor(*env_dims(cfg["env"]))
+    actor.oracle.load_state_dict(oracle.state_dict())
+    actor.to(device)
+    opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg["rma_lr"])
+    steps = cfg["rma_rounds"] * cfg["rma_episodes"] * cfg["rma_max_steps"]
+    data = Replay(cfg["env"], cfg["num_envs"], cfg["num_envs"] * (steps + 2 * T + 1), False, device)
+    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], 0),
+                      max_episode_steps=cfg["rma_max_steps"])
+    run = {"step": 0, "updates": 0, "wall_s": 0.0, "curve": []}
+    t0 = time.perf_counter()
+    try:
+        for round_ in range(cfg["rma_rounds"]):
+            returns = []
+            while len(returns) < cfg["rma_episodes"]:            # the student acts: its own histories
+                with torch.no_grad():
+                    mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
+                    action = squashed_sample(mean, log_std)[0].cpu().numpy()
+                returns += rollout.step(action, data)
+                run["step"] += cfg["num_envs"]
+            loss = _fit_adapter(actor, opt, data, cfg)
+            run["updates"] += cfg["rma_epochs"] * math.ceil(data.n * data.n_envs / cfg["rma_batch_size"])
+            run["curve"].append({"round": round_, "env_step": run["step"], "samples": data.n * data.n_envs,
+                                 "student_return": float(np.mean(returns)), "regression_loss": loss})
+            if progress:
+                log(f"{d}: round {round_ + 1}/{cfg['rma_rounds']}, {data.n * data.n_envs} samples, "
+                    f"student return {np.mean(returns):.0f}, regression loss {loss:.4g}")
+    finally:
+        rollout.close()
+    run["wall_s"] = time.perf_counter() - t0
+    finish_cell(d, cfg, actor.cpu(), run, device, threads, oracle_policy_sha256=json.loads(
+        (oracle_dir / "meta.json").read_text())["policy_sha256"])
+    return d
+
+
+def _fit_adapter(actor, opt, data, cfg):
+    """rma_epochs passes over every stored step, MSE of adapter(H) onto z(p); the last epoch's mean."""
+    slots = (torch.arange(data.n_envs, device=data.device)[:, None] * data.cap
+             + torch.arange(data.n, device=data.device)).reshape(-1)
+    for _ in range(cfg["rma_epochs"]):
+        total = 0.0
+        for batch_slots in slots[torch.randperm(len(slots), device=data.device)].split(cfg["rma_batch_size"]):
+            obs = data.gather(batch_slots)["obs"]
+            with torch.no_grad():
+                target = actor.oracle.encoder(obs["morphology"])
+            loss = F.mse_loss(actor.adapter(obs["history"]), target)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(batch_slots)
+    return total / len(slots)
 
 
 def finish_cell(d, cfg, actor, run, device, threads, **extra):
@@ -1461,16 +1534,25 @@ def finish_cell(d, cfg, actor, run, device, threads, **extra):
     write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
 
 
-def load_policy(d, ablate=False):
+def check_policy_file(d):
+    """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps)."""
+    try:
+        meta = json.loads((d / "meta.json").read_text())
+        ok = hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() == meta["policy_sha256"]
+    except (OSError, ValueError, KeyError, TypeError):
+        ok = False
+    if not ok:
+        raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
+                        "the cell with --force")
+
+
+def load_policy(d):
     """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
     d = Path(d)
     for name in ("policy.pt", "meta.json"):
         if not (d / name).exists():
             raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
-    meta = json.loads((d / "meta.json").read_text())
-    if hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() != meta.get("policy_sha256"):
-        raise DmapError(f"{d / 'policy.pt'} does not match the checksum in meta.json (corrupt or "
-                        "replaced): retrain the cell with --force")
+    check_policy_file(d)
     state = _torch_load(d / "policy.pt")
     cfg = state["config"]
     actor, _ = build_nets(cfg["arch"], cfg["env"])
@@ -1504,6 +1586,96 @@ def load_eval(path, env_name, test_sigma):
         raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
                         "and re-run `python dmap.py eval`")
     return returns
+
+
+# --- Zero-shot evaluation ---------------------------------------------------------------------
+
+EVAL_BATCH = 50  # bodies per policy call, padded: a body's actions never depend on its batch-mates
+EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial joint noise)
+
+
+def evaluate_bodies(actor, env_name, bodies, indices, ablate=False):
+    """One deterministic episode, a = tanh(mean), per body; all bodies step together and share
+    one padded policy call per step. Returns (returns, lengths)."""
+    n = len(bodies)
+    if not 0 < n <= EVAL_BATCH:
+        raise DmapError(f"evaluate_bodies takes 1..{EVAL_BATCH} bodies, got {n}")
+    envs = [make_env(env_name) for _ in range(n)]
+    obs = [env.reset(seed=EVAL_SEED + int(i), options={"morphology": p})[0]
+           for env, p, i in zip(envs, bodies, indices)]
+    morphology = torch.zeros(EVAL_BATCH, bodies.shape[1])
+    morphology[:n] = torch.as_tensor(bodies, dtype=torch.float32)
+    padded = {key: torch.zeros((EVAL_BATCH,) + value.shape) for key, value in obs[0].items()}
+    returns, lengths, live = np.zeros(n), np.zeros(n, np.int64), np.ones(n, bool)
+    kwargs = {"ablate": True} if ablate else {}
+    try:
+        while live.any():
+            for key in padded:
+                padded[key][:n] = torch.as_tensor(np.stack([o[key] for o in obs]))
+            with torch.no_grad():
+                mean = actor(pick(dict(padded, morphology=morphology), actor), **kwargs)[0]
+            action = torch.tanh(mean[:n]).numpy()
+            for i in np.flatnonzero(live):
+                obs[i], reward, terminated, truncated, _ = envs[i].step(action[i])
+                returns[i] += reward
+                lengths[i] += 1
+                live[i] = not (terminated or truncated)
+    finally:
+        for env in envs:
+            env.close()
+    return returns, lengths
+
+
+def _eval_chunk(args):
+    """Worker: load the cell's policy and evaluate one chunk of test bodies (one thread)."""
+    policy_dir, env_name, bodies, indices, ablate = args
+    torch.set_num_threads(1)
+    actor, _ = load_policy(policy_dir)
+    return evaluate_bodies(actor, env_name, bodies, indices, ablate)
+
+
+def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jobs=1, force=False,
+                  n_bodies=TESTSET_SIZE, log=print):
+    """Zero-shot eval of a trained cell on the fixed test sets -> eval_sigma<σ>.json (SPEC §6).
+
+    dmap-ne reads the dmap cell's weights with every e_j zeroed; its files go to the dmap-ne cell.
+    Already evaluated test sigmas are skipped (after their checksum is checked) unless force."""
+    source = cell_dir(root, env_name, "dmap" if arch == "dmap-ne" else arch, sigma, seed)
+    check_policy_file(source)
+    policy_sha = json.loads((source / "meta.json").read_text())["policy_sha256"]
+    check_positive("jobs", jobs)
+    written = []
+    for test_sigma in test_sigmas:
+        path = eval_path(root, env_name, arch, sigma, seed, test_sigma)
+        if path.exists() and not force:
+            load_eval(path, env_name, test_sigma)
+            continue
+        bodies, sha = load_testset(env_name, test_sigma)
+        bodies = bodies[:n_bodies]
+        chunks = [(source, env_name, bodies[i:i + EVAL_BATCH], range(i, min(i + EVAL_BATCH, len(bodies))),
+                   arch == "dmap-ne") for i in range(0, len(bodies), EVAL_BATCH)]
+        if jobs == 1 or len(chunks) == 1:
+            results = [_eval_chunk(c) for c in chunks]
+        else:
+            with _process_pool(min(jobs, len(chunks))) as pool:
+                results = list(pool.map(_eval_chunk, chunks))
+        returns = np.concatenate([r for r, _ in results])
+        lengths = np.concatenate([n for _, n in results])
+        write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": sigma, "seed": seed,
+                                       "test_sigma": test_sigma, "testset_sha256": sha,
+                                       "policy_sha256": policy_sha, "deterministic": True,
+                                       "returns": returns.round(6).tolist(),
+                                       "lengths": lengths.tolist()}) + "\n")
+        log(f"{path}: mean return {returns.mean():.1f} over {len(returns)} bodies")
+        written.append(path)
+    return written
+
+
+def _process_pool(jobs):
+    """Fresh interpreters (spawn): torch's thread pools are not fork-safe."""
+    import concurrent.futures
+    import multiprocessing
+    return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
 
 
 def cell_results(root, env_name, arch, sigma, seeds, test_sigma):

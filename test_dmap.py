@@ -1,16 +1,20 @@
 """Tests of dmap.py, grouped in the order of its sections (smoke budgets only)."""
+import copy
 import json
 import multiprocessing as mp
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 import xml.etree.ElementTree as ET
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch
 from gymnasium.utils.env_checker import check_env
 
 import dmap
@@ -354,7 +358,7 @@ def test_table_cells_from_result_files(tmp_path):
 # 4. Networks and 5. SAC
 # ---------------------------------------------------------------------------------------------
 
-torch = pytest.importorskip("torch")
+
 
 
 def lin(a, b):
@@ -481,3 +485,192 @@ def test_sac_update_moves_target_by_tau():
     for before, target, online in zip(target_before, sac.critic_target.parameters(), sac.critic.parameters()):
         torch.testing.assert_close(target, before + 0.005 * (online - before))
     assert sac.log_alpha.exp() < 1.0  # alpha moved (entropy above target at the start)
+
+
+# ---------------------------------------------------------------------------------------------
+# 6. Replay and training
+# ---------------------------------------------------------------------------------------------
+
+def test_replay_history_equals_the_online_history():
+    """At episode starts, mid-episode and across the ring's wrap-around (SPEC §4)."""
+    replay = dmap.Replay("hopper", 2, 2 * 150, prioritized=True)
+    rollout = dmap.Rollout("hopper", 0.3, 2, seed=3)
+    rng, online = np.random.default_rng(0), []
+    try:
+        for _ in range(500):
+            online.append({k: v.copy() for k, v in rollout.obs.items()})
+            rollout.step(rng.uniform(-0.05, 0.05, (2, 3)).astype(np.float32), replay)
+    finally:
+        rollout.close()
+    n, cap = replay.n, replay.cap
+    logical = np.arange(n - cap + dmap.T, n)
+    seen = {"start": 0, "long": 0, "wrapped": 0}
+    for e in range(2):
+        slots = torch.as_tensor(e * cap + logical % cap)
+        batch = replay.gather(slots)
+        for i, j in enumerate(logical):
+            k = int(replay.data["k"][e, j % cap])
+            for key in ("state", "prev_action", "history"):
+                np.testing.assert_array_equal(batch["obs"][key][i].numpy(), online[j][key][e])
+            if j + 1 < n and int(replay.data["k"][e, (j + 1) % cap]) == k + 1:   # same episode
+                for key in ("state", "prev_action", "history"):
+                    np.testing.assert_array_equal(batch["next_obs"][key][i].numpy(), online[j + 1][key][e])
+            seen["start"] += k == 0
+            seen["long"] += k >= dmap.T
+            seen["wrapped"] += j % cap < dmap.T <= k
+    assert n > 2 * cap and all(v > 0 for v in seen.values()), seen
+
+
+def test_prioritised_sampling_follows_priorities():
+    replay = dmap.Replay("hopper", 1, 200, prioritized=True)
+    for i in range(300):   # wraps: the T slots before the oldest are retired (priority 0)
+        replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
+                   np.zeros((1, 5)), np.array([i]))
+    live = np.arange(300 - 200 + dmap.T, 300) % 200
+    assert torch.equal(replay.tree.leaves(torch.arange(200)) > 0, torch.isin(torch.arange(200), torch.as_tensor(live)))
+    replay.update_priorities(torch.as_tensor(live[:2]), torch.tensor([9.0, 0.0]))
+    torch.manual_seed(0)
+    slots, _, w = replay.sample(20000)
+    assert set(slots.tolist()) <= set(live.tolist())
+    p = (np.array([9.0, 0.0]) + dmap.PER_EPS) ** dmap.PER_ALPHA
+    total = p.sum() + (len(live) - 2) * 1.0
+    share = (slots == int(live[0])).float().mean().item()
+    assert abs(share - p[0] / total) < 0.01 and w.max() == 1.0 and w.min() > 0
+
+
+def test_replay_stores_each_transition_once():
+    replay = dmap.Replay("ant", 2, 20_000, prioritized=False)
+    n_s, n_a, n_p = dmap.env_dims("ant")
+    raw = (2 * n_s + n_a + 2 + n_p) * 4  # s, s', a, r, done, p as float32
+    assert replay.nbytes() / 20_000 <= 2 * raw
+
+
+def smoke_cfg(env_name="hopper", arch="simple", **kw):
+    return dmap.train_config(env_name, arch, 0.1, 0, "smoke", **kw)
+
+
+@pytest.mark.parametrize("env_name", ENVS)
+@pytest.mark.parametrize("arch", ["simple", "oracle", "tcn", "dmap"])
+def test_every_arch_trains_and_writes_a_loadable_cell(tmp_path, env_name, arch):
+    cfg = smoke_cfg(env_name, arch)
+    d = dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+    assert sorted(p.name for p in d.iterdir()) == ["config.json", "curve.csv", "meta.json", "policy.pt"]
+    actor, stored = dmap.load_policy(d)
+    assert stored == cfg and json.loads((d / "config.json").read_text()) == cfg
+    meta = json.loads((d / "meta.json").read_text())
+    assert meta["env_steps"] == 600 and meta["updates"] == 75 and meta["profile"] == "smoke"
+    rows = (d / "curve.csv").read_text().splitlines()
+    assert rows[0].split(",") == list(dmap.CURVE_COLUMNS) and len(rows) == 1 + 6
+
+
+def _weights_and_curve(d):
+    state = torch.load(d / "policy.pt", weights_only=True)["actor"]
+    curve = [r.split(",") for r in (d / "curve.csv").read_text().splitlines()]
+    wall = curve[0].index("wall_s")
+    return state, [r[:wall] + r[wall + 1:] for r in curve]
+
+
+def test_two_identical_runs_give_identical_weights(tmp_path):
+    cfg = smoke_cfg("hopper", "dmap")
+    a = _weights_and_curve(dmap.train(cfg, tmp_path / "a", progress=False, log=lambda *_: None))
+    b = _weights_and_curve(dmap.train(cfg, tmp_path / "b", progress=False, log=lambda *_: None))
+    assert a[1] == b[1] and a[0].keys() == b[0].keys()
+    assert all(torch.equal(a[0][k], b[0][k]) for k in a[0])
+
+
+def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
+    args = [sys.executable, dmap.__file__, "train", "--env", "hopper", "--arch", "simple", "--profile", "smoke",
+            "--env-steps", "4000", "--learning-starts", "100", "--artifacts", str(tmp_path)]
+    d = tmp_path / "hopper" / "simple" / "sigma0.1" / "seed0"
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (d / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "rerun the same command to resume" in err and "Traceback" not in err
+    ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
+    step = ckpt["run"]["step"]
+    assert 0 < step < 4000 and not (d / "meta.json").exists()
+    restored = {}
+    real_replay, real_sac = dmap.Replay.load_state_dict, dmap._load_sac_state
+
+    def spy_replay(self, state):
+        real_replay(self, state)
+        restored["replay"] = self.state_dict()
+
+    def spy_sac(sac, state):
+        real_sac(sac, state)
+        restored["sac"] = copy.deepcopy(dmap._sac_state(sac))
+    monkeypatch.setattr(dmap.Replay, "load_state_dict", spy_replay)
+    monkeypatch.setattr(dmap, "_load_sac_state", spy_sac)
+    lines = []
+    cfg = smoke_cfg(env_steps=4000, learning_starts=100)
+    dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert f"resuming at env step {step}" in lines[0]
+    for key, value in ckpt["replay"]["data"].items():
+        assert torch.equal(restored["replay"]["data"][key], value)
+    assert restored["sac"]["critic_opt"]["state"][0]["exp_avg"].equal(ckpt["sac"]["critic_opt"]["state"][0]["exp_avg"])
+    assert restored["sac"]["actor_opt"]["state"][0]["step"] == ckpt["sac"]["actor_opt"]["state"][0]["step"]
+    rows = [int(r.split(",")[0]) for r in (d / "curve.csv").read_text().splitlines()[1:]]
+    assert rows == list(range(100, 4001, 100))   # nothing lost, nothing twice
+    assert not (d / "checkpoint.pt").exists() and (d / "meta.json").exists()
+
+
+def test_finished_cell_is_skipped_and_a_changed_config_refused(tmp_path):
+    cfg = smoke_cfg()
+    d = dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+    before = (d / "policy.pt").read_bytes()
+    lines = []
+    dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert "skipped" in lines[0] and (d / "policy.pt").read_bytes() == before
+    with pytest.raises(dmap.DmapError, match=r"utd: stored 0.25 != asked 0.5.*--force"):
+        dmap.train(smoke_cfg(utd=0.5), tmp_path, progress=False, log=lambda *_: None)
+    dmap.train(smoke_cfg(utd=0.5), tmp_path, force=True, progress=False, log=lambda *_: None)
+    assert json.loads((d / "config.json").read_text())["utd"] == 0.5
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
+    real_update, calls = dmap.SAC.update, {"n": 0}
+
+    def poisoned(self, batch, weights=None):
+        losses, td = real_update(self, batch, weights)
+        calls["n"] += 1
+        if calls["n"] > 60:
+            losses["critic_loss"] = torch.tensor(float("nan"))
+        return losses, td
+    monkeypatch.setattr(dmap.SAC, "update", poisoned)
+    with pytest.raises(dmap.DmapError, match="loss became nan.*last good checkpoint"):
+        dmap.train(smoke_cfg(checkpoint_every=100), tmp_path, progress=False, log=lambda *_: None)
+    d = tmp_path / "hopper" / "simple" / "sigma0.1" / "seed0"
+    ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
+    assert ckpt["run"]["updates"] <= 60 and not (d / "meta.json").exists()
+    assert all(torch.isfinite(v).all() for v in ckpt["sac"]["actor"].values())
+
+
+def test_train_bad_input_is_one_clear_line(tmp_path):
+    base = ["train", "--profile", "smoke", "--artifacts", str(tmp_path)]
+    for args, message in ((["--env", "hopper", "--arch", "mlp"], "cannot be trained"),
+                          (["--env", "hopper", "--arch", "dmap-ne"], "ablate"),
+                          (["--env", "mouse", "--arch", "simple"], "unknown env"),
+                          (["--env", "hopper", "--arch", "simple", "--sigma", "1.0"], "sigma"),
+                          (["--env", "hopper", "--arch", "simple", "--env-steps", "0"], "env_steps"),
+                          (["--env", "hopper", "--arch", "simple", "--utd", "-1"], "utd")):
+        out = run_cli(*base, *args)
+        assert out.returncode != 0 and "Traceback" not in out.stderr, args
+        assert len(out.stderr.strip().splitlines()) == 1 and message in out.stderr, (args, out.stderr)
+    d = tmp_path / "hopper" / "simple" / "sigma0.1" / "seed0"
+    d.mkdir(parents=True)
+    (d / "checkpoint.pt").write_bytes(b"PK\x03\x04 truncated")
+    out = run_cli(*base, "--env", "hopper", "--arch", "simple")
+    assert out.returncode != 0 and "corrupt or truncated" in out.stderr and "Traceback" not in out.stderr
+    assert (d / "checkpoint.pt").read_bytes() == b"PK\x03\x04 truncated"  # nothing overwritten
+    (d / "checkpoint.pt").unlink()
+    assert run_cli(*base, "--env", "hopper", "--arch", "simple").returncode == 0
+    policy = (d / "policy.pt").read_bytes()
+    (d / "policy.pt").write_bytes(policy[: len(policy) // 2])
+    out = run_cli(*base, "--env", "hopper", "--arch", "simple")
+    assert out.returncode != 0 and "policy.pt" in out.stderr and "--force" in out.stderr
+    assert len((d / "policy.pt").read_bytes()) == len(policy) // 2
+    with pytest.raises(dmap.DmapError, match="policy.pt"):
+        dmap.load_policy(d)
