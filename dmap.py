@@ -1520,7 +1520,7 @@ def _fit_adapter(actor, opt, data, cfg):
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            total += float(loss) * len(batch_slots)
+            total += loss.item() * len(batch_slots)
     return total / len(slots)
 
 
@@ -1575,17 +1575,17 @@ def eval_path(root, env_name, arch, sigma, seed, test_sigma):
 
 
 def load_eval(path, env_name, test_sigma):
-    """Per-body returns of one eval file, refused when its test set is no longer ours."""
+    """(per-body returns, profile) of one eval file, refused when its test set is no longer ours."""
     try:
         data = json.loads(Path(path).read_text())
         returns = np.asarray(data["returns"], dtype=np.float64)
-        stored = data["testset_sha256"]
+        stored, profile = data["testset_sha256"], data["profile"]
     except (ValueError, KeyError, TypeError) as e:
         raise DmapError(f"{path} is corrupt ({e}): delete it and re-run `python dmap.py eval`") from None
     if stored != load_testset(env_name, test_sigma)[1]:
         raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
                         "and re-run `python dmap.py eval`")
-    return returns
+    return returns, profile
 
 
 # --- Zero-shot evaluation ---------------------------------------------------------------------
@@ -1642,13 +1642,12 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
     Already evaluated test sigmas are skipped (after their checksum is checked) unless force."""
     source = cell_dir(root, env_name, "dmap" if arch == "dmap-ne" else arch, sigma, seed)
     check_policy_file(source)
-    policy_sha = json.loads((source / "meta.json").read_text())["policy_sha256"]
+    meta = json.loads((source / "meta.json").read_text())
     check_positive("jobs", jobs)
     written = []
     for test_sigma in test_sigmas:
         path = eval_path(root, env_name, arch, sigma, seed, test_sigma)
-        if path.exists() and not force:
-            load_eval(path, env_name, test_sigma)
+        if path.exists() and not force and len(load_eval(path, env_name, test_sigma)[0]) == n_bodies:
             continue
         bodies, sha = load_testset(env_name, test_sigma)
         bodies = bodies[:n_bodies]
@@ -1663,7 +1662,8 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
         lengths = np.concatenate([n for _, n in results])
         write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": sigma, "seed": seed,
                                        "test_sigma": test_sigma, "testset_sha256": sha,
-                                       "policy_sha256": policy_sha, "deterministic": True,
+                                       "profile": meta["profile"], "policy_sha256": meta["policy_sha256"],
+                                       "deterministic": True,
                                        "returns": returns.round(6).tolist(),
                                        "lengths": lengths.tolist()}) + "\n")
         log(f"{path}: mean return {returns.mean():.1f} over {len(returns)} bodies")
@@ -1678,13 +1678,16 @@ def _process_pool(jobs):
     return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
 
 
-def cell_results(root, env_name, arch, sigma, seeds, test_sigma):
-    """{seed: per-body returns} for the seeds whose eval file exists."""
+def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None):
+    """{seed: per-body returns} of the seeds evaluated on the first n_bodies test bodies (and
+    trained with `profile`, when given: a table never mixes budgets)."""
     found = {}
     for seed in seeds:
         path = eval_path(root, env_name, arch, sigma, seed, test_sigma)
         if path.exists():
-            found[seed] = load_eval(path, env_name, test_sigma)
+            returns, trained_with = load_eval(path, env_name, test_sigma)
+            if len(returns) == n_bodies and profile in (None, trained_with):
+                found[seed] = returns
     return found
 
 
@@ -1703,6 +1706,101 @@ def paired_p(per_seed_a, per_seed_b):
     a = np.mean([per_seed_a[s] for s in seeds], axis=0)
     b = np.mean([per_seed_b[s] for s in seeds], axis=0)
     return float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
+
+
+# --- The reproduce grid -----------------------------------------------------------------------
+
+# Seconds per gradient update (batch 256, one thread) and per env step of one cell, measured on
+# this project's 2-core machine (`bench --what update`, `bench --what train`); estimates only.
+EST_UPDATE_S = {"ant": {"simple": 0.011, "oracle": 0.012, "tcn": 0.016, "dmap": 0.080},
+                "half_cheetah": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
+                "walker": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
+                "hopper": {"simple": 0.009, "oracle": 0.010, "tcn": 0.012, "dmap": 0.040}}
+EST_STEP_S = 0.0007          # env step + acting, per env step of a trainer
+EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
+
+
+def estimate_cpu_s(cell, profile, n_bodies=TESTSET_SIZE):
+    """Rough CPU seconds to train and evaluate one cell from scratch (dependencies included)."""
+    env_name, arch, _, _ = cell
+    budget = PROFILES[profile]
+    eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
+    if arch == "dmap-ne":
+        return eval_s
+    base = "oracle" if arch == "rma" else arch
+    sac = budget["env_steps"] * (EST_STEP_S + budget["utd"] * EST_UPDATE_S[env_name][base]) + eval_s
+    if arch == "rma":
+        rma = RMA_PROFILES[profile]
+        sac += rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
+    return sac
+
+
+def cell_state(root, cell, profile, n_bodies):
+    """'evaluated', 'trained' (not evaluated on every test sigma) or 'missing'."""
+    env_name, arch, sigma, seed = cell
+    if all(cell_results(root, env_name, arch, sigma, [seed], t, n_bodies, profile) for t in SIGMAS_TEST):
+        return "evaluated"
+    source = "dmap" if arch == "dmap-ne" else arch
+    d = cell_dir(root, env_name, source, sigma, seed)
+    with contextlib.suppress(DmapError):
+        if cell_status(d, train_config(env_name, source, sigma, seed, profile)) == "done":
+            return "trained"
+    return "missing"
+
+
+def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: None):
+    """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it."""
+    env_name, arch, sigma, seed = cell
+    source = "dmap" if arch == "dmap-ne" else arch
+    if train_missing:
+        train(train_config(env_name, source, sigma, seed, profile), root, device="cpu", threads=1,
+              progress=False, log=log)
+    evaluate_cell(root, env_name, arch, sigma, seed, n_bodies=n_bodies, log=log)
+
+
+def _fill_cell_task(args):
+    """Pool worker: one cell; its error comes back as text, so the other cells go on."""
+    torch.set_num_threads(1)
+    try:
+        fill_cell(*args)
+        return None
+    except Exception as e:  # noqa: BLE001  (any failure of one cell is reported with its key)
+        return f"{type(e).__name__}: {e}"
+
+
+def cell_label(cell):
+    env_name, arch, sigma, seed = cell
+    return f"{env_name}/{arch}/sigma{sigma}/seed{seed}"
+
+
+def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print):
+    """Fill the cells (train + eval, or eval only) in `jobs` processes; {cell: error} of failures.
+
+    Two waves: RMA and DMAP-ne read the Oracle and DMAP cells, so they run after them."""
+    check_positive("jobs", jobs)
+    waves = [[c for c in cells if c[1] not in ("rma", "dmap-ne")], [c for c in cells if c[1] in ("rma", "dmap-ne")]]
+    failed, done, total = {}, 0, len(cells)
+    with _progress(True, total, "cells") as bar:
+        for wave in waves:
+            tasks = [(root, c, profile, n_bodies, train_missing) for c in wave]
+            if jobs == 1 or len(tasks) <= 1:
+                outcomes = (_fill_cell_task(t) for t in tasks)
+                pool = None
+            else:
+                pool = _process_pool(min(jobs, len(tasks)))
+                outcomes = pool.map(_fill_cell_task, tasks)
+            try:
+                for cell, error in zip(wave, outcomes):
+                    done += 1
+                    if error is not None:
+                        failed[cell] = error
+                    log(f"[{done}/{total}] {cell_label(cell)}: {'FAILED: ' + error if error else 'done'}")
+                    if bar is not None:
+                        bar.update(1)
+            finally:
+                if pool is not None:
+                    pool.shutdown(cancel_futures=True)
+    return failed
 
 
 # =============================================================================================
@@ -1733,19 +1831,91 @@ TABLES = tuple(PAIR_TABLES) + tuple(GRID_TABLES)
 FORMATS = ("md", "tex", "csv")
 
 
-def _cell(results, n_seeds):
-    """(text, mean-or-None) of one table cell; fewer seeds than asked are said in the text."""
-    if not results:
-        return MISSING
-    mean, sem = mean_sem(results)
-    text = f"{mean:.0f} ± {sem:.0f}"
-    return text if len(results) == n_seeds else f"{text} ({len(results)}/{n_seeds} seeds)"
+# The paper's published mean ± SEM (its Tables 1-8), typed in once as data for --compare-paper.
+# One row per (env, train sigma, test sigma); columns in ALL_ARCH_ORDER.
+PAPER_RESULTS = """
+ant          0.1 0.1   2138±16   2240±11   1966±18    932±45   2148±16   2164±17
+ant          0.1 0.3   1124±26   1105±26   1004±22    479±26   1078±27   1034±28
+ant          0.1 0.5    604±17    579±18    536±16    289±15    598±16    572±19
+ant          0.1 0.7    145±30    129±30    139±28    162±16    154±30    169±26
+ant          0.3 0.1    2103±6    2051±7    2015±6    238±12    2124±5   1671±20
+ant          0.3 0.3   1700±17   1623±19   1542±19    251±11   1723±18   1270±20
+ant          0.3 0.5    924±22    856±22    833±20     227±9    900±24    796±18
+ant          0.3 0.7    306±32    228±33    230±32    185±12    261±30    283±28
+ant          0.5 0.1    1667±5    1477±5    1347±7    692±30    1665±6    358±13
+ant          0.5 0.3   1428±11   1280±11   1133±11    620±26   1454±11    444±14
+ant          0.5 0.5    966±16    960±14    881±12    481±20    974±18    391±14
+ant          0.5 0.7    409±27    504±22    364±31    273±21    479±21    236±20
+half_cheetah 0.1 0.1   2197±16   2261±11   1493±15   2278±10   2203±17   1633±25
+half_cheetah 0.1 0.3   1159±38   1369±38    877±36   1426±36    966±43    825±36
+half_cheetah 0.1 0.5    216±49    374±52    137±46    475±51    100±48    208±41
+half_cheetah 0.1 0.7   -307±45   -142±48   -205±44   -147±48   -375±44   -225±42
+half_cheetah 0.3 0.1   1795±11    1900±9   1578±15    1719±8    1824±9   1704±11
+half_cheetah 0.3 0.3   1402±27   1577±22   1132±29   1540±20   1469±24   1412±22
+half_cheetah 0.3 0.5    822±42   1033±38    552±42   1117±35    892±43    787±40
+half_cheetah 0.3 0.7    350±48    453±47    151±45    462±45    250±50    267±45
+half_cheetah 0.5 0.1    748±23    816±12    718±18    466±33    834±17     601±7
+half_cheetah 0.5 0.3    697±23    788±15    660±22    603±27    766±21     585±9
+half_cheetah 0.5 0.5    595±26    669±23    507±29    553±27    668±24    482±19
+half_cheetah 0.5 0.7    399±30    443±30    303±33    373±31    364±33    312±27
+walker       0.1 0.1   1750±28   1229±24    337±16   1060±42   1780±26   1909±17
+walker       0.1 0.3    877±37    666±25    283±15    504±31    622±34    900±37
+walker       0.1 0.5    318±26    265±19    153±13    211±20    226±20    354±27
+walker       0.1 0.7    165±20    140±15    114±12    113±14    106±14    165±19
+walker       0.3 0.1    906±22     943±9    482±15    574±19   1028±21    846±12
+walker       0.3 0.3    836±23    893±11    470±16    518±19    908±23    691±17
+walker       0.3 0.5    487±23    518±20    239±14    342±18    491±24    388±18
+walker       0.3 0.7    248±18    289±19    171±14    219±16    267±19    221±16
+walker       0.5 0.1    746±13     949±7    533±17    702±16    783±14    468±12
+walker       0.5 0.3    722±14    887±11    490±17    716±16    787±13    484±13
+walker       0.5 0.5    579±17    743±15    341±17    584±18    625±17    397±14
+walker       0.5 0.7    374±17    504±19    207±15    418±19    424±18    318±14
+hopper       0.1 0.1   1859±19   1842±18    984±33   1762±16   1859±18   1807±25
+hopper       0.1 0.3   1044±34    857±33    536±27    960±36    947±33    760±35
+hopper       0.1 0.5    356±24    308±23    216±20    310±29    417±25    303±22
+hopper       0.1 0.7    217±19    208±19    160±15    206±24    219±18    188±18
+hopper       0.3 0.1   1683±16   1676±14    729±25   1591±12   1618±16    1351±9
+hopper       0.3 0.3   1267±27   1316±24    748±23   1368±20   1296±26   1121±18
+hopper       0.3 0.5    532±28    729±30    456±23    672±29    666±29    562±23
+hopper       0.3 0.7    329±24    443±27    334±21    382±26    371±26    342±21
+hopper       0.5 0.1   1169±13    1109±5    612±19    1272±8   1224±13    1002±7
+hopper       0.5 0.3    961±18    1102±8    675±19   1161±14   1070±16   1036±12
+hopper       0.5 0.5    730±21    953±15    482±20   1017±18    919±18    863±19
+hopper       0.5 0.7    428±21    591±23    342±19    643±25    558±22    576±22
+"""
 
 
-def build_table(label, root, envs, sigmas, seeds, profile):
+def paper_results():
+    """{(env, train sigma, test sigma, arch): (mean, sem)} of the paper."""
+    out = {}
+    for line in PAPER_RESULTS.strip().splitlines():
+        env_name, train_sigma, test_sigma, *cells = line.split()
+        for arch, cell in zip(ALL_ARCH_ORDER, cells):
+            mean, sem = cell.split("±")
+            out[env_name, float(train_sigma), float(test_sigma), arch] = (float(mean), float(sem))
+    return out
+
+
+def _cell(results, n_seeds, paper=None):
+    """The text of one table cell; fewer seeds than asked are said in the text."""
+    text = MISSING
+    if results:
+        mean, sem = mean_sem(results)
+        text = f"{mean:.0f} ± {sem:.0f}" + ("" if len(results) == n_seeds else f" ({len(results)}/{n_seeds} seeds)")
+    return text if paper is None else f"{text} (paper {paper[0]:.0f} ± {paper[1]:.0f})"
+
+
+def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False):
     """A table as {"label", "caption", "header", "rows"}; rows hold (text, bold) cells."""
     seeds = list(seeds)
-    caption_tail = f" Profile `{profile}`, {len(seeds)} seed(s) per cell; bold: paired t-test p < {P_BOLD:g}."
+    paper = paper_results() if compare_paper else {}
+    budget = PROFILES[profile]
+    caption_tail = (f" Profile `{profile}` ({budget['env_steps']:,} env steps, UTD {budget['utd']}), "
+                    f"{len(seeds)} seed(s) x {n_bodies} test bodies per cell; bold: paired t-test p < {P_BOLD:g}."
+                    + (" In parentheses: the paper's value." if compare_paper else ""))
+
+    def results(e, a, trained, tested):
+        return cell_results(root, e, a, trained, seeds, tested, n_bodies, profile)
     if label in PAIR_TABLES:
         archs, caption = PAIR_TABLES[label]
         header = ["σ"] + [f"{ENV_LABELS[e]} {ARCH_LABELS[a]}" for e in envs for a in archs]
@@ -1753,11 +1923,12 @@ def build_table(label, root, envs, sigmas, seeds, profile):
         for sigma in sigmas:
             row = [(f"σ = {sigma}", False)]
             for e in envs:
-                res = [cell_results(root, e, a, sigma, seeds, sigma) for a in archs]
+                res = [results(e, a, sigma, sigma) for a in archs]
                 p = paired_p(*res) if all(res) else float("nan")
                 means = [mean_sem(r)[0] if r else None for r in res]
                 best = int(np.argmax(means)) if all(m is not None for m in means) else -1
-                row += [(_cell(r, len(seeds)), p < P_BOLD and i == best) for i, r in enumerate(res)]
+                row += [(_cell(r, len(seeds), paper.get((e, sigma, sigma, a))), p < P_BOLD and i == best)
+                        for i, (a, r) in enumerate(zip(archs, res))]
             rows.append(row)
         return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
     train_sigma, caption = GRID_TABLES[label]
@@ -1767,7 +1938,7 @@ def build_table(label, root, envs, sigmas, seeds, profile):
         for sigma in (sigmas if train_sigma is None else SIGMAS_TEST):
             trained = sigma if train_sigma is None else train_sigma
             rows.append([(f"{ENV_LABELS[e]} σ={sigma}", False)] + [
-                (_cell(cell_results(root, e, a, trained, seeds, sigma), len(seeds)), False)
+                (_cell(results(e, a, trained, sigma), len(seeds), paper.get((e, trained, sigma, a))), False)
                 for a in ALL_ARCH_ORDER])
     return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
 
@@ -1979,19 +2150,72 @@ def train_command(env_name, arch, sigma, seed, profile, device, threads, force, 
     train(cfg, artifacts, device=device, threads=threads, force=force, log=click.echo)
 
 
+def _eval_options(fn):
+    """The options `eval` and `ablate` share: one trained cell and where to test it."""
+    for option in reversed([
+            click.option("--env", "env_name", required=True, help=f"One of {', '.join(ENV_NAMES)}."),
+            click.option("--sigma", type=float, default=0.1, show_default=True, help="Training sigma."),
+            click.option("--seed", type=int, default=0, show_default=True),
+            click.option("--test-sigma", "test_sigmas", default=",".join(map(str, SIGMAS_TEST)), show_default=True),
+            click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE,
+                         show_default=True, help="Evaluate the first N test bodies only."),
+            click.option("--jobs", type=int, default=1, show_default=True, help="Worker processes."),
+            click.option("--force", is_flag=True, help="Re-evaluate what is already evaluated."),
+            ARTIFACTS_OPTION]):
+        fn = option(fn)
+    return fn
+
+
+def _evaluate(env_name, arch, sigma, seed, test_sigmas, n_bodies, jobs, force, artifacts):
+    check_env_name(env_name)
+    test_sigmas = _list(test_sigmas, float, SIGMAS_TEST, "test sigma")
+    written = evaluate_cell(artifacts, env_name, arch, check_sigma(sigma), seed, test_sigmas, jobs, force,
+                            n_bodies, log=click.echo)
+    if not written:
+        click.echo("already evaluated on every test sigma asked (--force re-evaluates)")
+
+
+@cli.command("eval")
+@click.option("--arch", required=True, type=click.Choice(TRAINABLE))
+@_eval_options
+def eval_command(arch, **kw):
+    """Zero-shot evaluation of a trained cell on the fixed test bodies (deterministic actions).
+
+    Example: python dmap.py eval --env hopper --arch dmap --sigma 0.3 --seed 0 --test-sigma 0.3,0.7
+    """
+    _evaluate(arch=arch, **kw)
+
+
+@cli.command()
+@_eval_options
+def ablate(**kw):
+    """DMAP-ne: evaluate a trained DMAP cell with every encoding e_j zeroed (stored as dmap-ne).
+
+    Example: python dmap.py ablate --env hopper --sigma 0.3 --seed 0
+    """
+    _evaluate(arch="dmap-ne", **kw)
+
+
 @cli.command()
 @click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
 @click.option("--envs", default=",".join(ENV_NAMES), show_default=True)
 @click.option("--archs", default=",".join(ARCHS), show_default=True)
 @click.option("--sigmas", default=",".join(map(str, SIGMAS_TRAIN)), show_default=True)
 @click.option("--seeds", default="0-4", show_default=True, help="A range 0-4 or a list 0,1,2.")
+@click.option("--train/--no-train", "train_missing", default=False, show_default=True,
+              help="Train and evaluate the missing cells (else: evaluate what is trained, print the rest).")
+@click.option("--jobs", type=int, default=1, show_default=True, help="Cells in parallel (processes).")
+@click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE,
+              show_default=True, help="Test bodies per test set (fewer: a quick look, its own cells).")
 @click.option("--format", "formats", default="md,tex,csv", show_default=True)
 @click.option("--tables", default=",".join(TABLES), show_default=True)
+@click.option("--compare-paper", is_flag=True, help="Print the paper's mean ± SEM beside each cell.")
 @ARTIFACTS_OPTION
-def reproduce(profile, envs, archs, sigmas, seeds, formats, tables, artifacts):
-    """Rebuild every paper table from the cached cells (missing cells shown as missing).
+def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, n_bodies, formats, tables,
+              compare_paper, artifacts):
+    """Rebuild every paper table from the cached cells; --train fills the missing ones first.
 
-    Example: python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2
+    Example: python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2 --train --jobs 2
     """
     envs = _list(envs, str, ENV_NAMES, "env")
     archs = _list(archs, str, ARCHS, "arch")
@@ -1999,21 +2223,31 @@ def reproduce(profile, envs, archs, sigmas, seeds, formats, tables, artifacts):
     seeds = _list(seeds, int, what="seed")
     formats = _list(formats, str, FORMATS, "format")
     labels = _list(tables, str, TABLES, "table")
+    check_positive("jobs", jobs)
     cells = [(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
-    evaluated = [c for c in cells if cell_results(artifacts, *c[:3], [c[3]], c[2])]
+    state = {c: cell_state(artifacts, c, profile, n_bodies) for c in cells}
+    counts = {s: sum(v == s for v in state.values()) for s in ("evaluated", "trained", "missing")}
+    missing = [c for c in cells if state[c] == "missing"]
+    cpu_h = sum(estimate_cpu_s(c, profile, n_bodies) for c in missing) / 3600
     click.echo(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
-               f"{len(cells)} cells, profile {profile}; evaluated: {len(evaluated)}, "
-               f"missing: {len(cells) - len(evaluated)}")
+               f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
+               f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)")
+    todo = [c for c in cells if state[c] == "trained" or (train_missing and state[c] == "missing")]
+    failed = run_grid(artifacts, todo, profile, n_bodies, jobs, train_missing, log=click.echo) if todo else {}
     out = Path(artifacts) / "tables"
     for label in labels:
-        table = build_table(label, artifacts, envs, sigmas, seeds, profile)
+        table = build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies, compare_paper)
         for fmt in formats:
             write_atomic(out / f"{label.split(':')[1]}.{fmt}", render_table(table, fmt))
         click.echo("\n" + render_table(table, "md"))
-    if len(evaluated) < len(cells):
-        click.echo(f"{len(cells) - len(evaluated)} cells are missing (shown as {MISSING}). This version "
-                   "cannot train them yet: the training commands land with the SAC issue.")
+    if missing and not train_missing:
+        click.echo(f"{len(missing)} cells are missing (shown as {MISSING}), about {cpu_h:.1f} CPU-hours. To fill "
+                   f"them: python dmap.py reproduce --train --jobs N (same options)")
     click.echo(f"tables written to {out}")
+    if failed:
+        for cell, error in failed.items():
+            click.echo(f"failed: {cell_label(cell)}: {error}", err=True)
+        raise DmapError(f"{len(failed)} of {len(todo)} cells failed (listed above); rerun to retry them")
 
 
 @cli.command()

@@ -340,7 +340,7 @@ def test_table_cells_from_result_files(tmp_path):
             data[arch, seed] = returns
             dmap.write_atomic(dmap.eval_path(tmp_path, "hopper", arch, 0.3, seed, 0.3),
                               json.dumps({"returns": returns.tolist(), "lengths": [1000] * 100,
-                                          "testset_sha256": checksum}))
+                                          "testset_sha256": checksum, "profile": "smoke"}))
     table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
     all_simple = np.concatenate([data["simple", 0], data["simple", 1]])
     simple_cell, oracle_cell = table["rows"][0][1], table["rows"][0][2]
@@ -674,3 +674,123 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
     assert len((d / "policy.pt").read_bytes()) == len(policy) // 2
     with pytest.raises(dmap.DmapError, match="policy.pt"):
         dmap.load_policy(d)
+
+
+# ---------------------------------------------------------------------------------------------
+# 7. Evaluation, statistics and the reproduce grid
+# ---------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def trained_cells(tmp_path_factory):
+    """Smoke cells of hopper sigma 0.3, seed 0: dmap, and rma on top of its oracle."""
+    root = tmp_path_factory.mktemp("cells")
+    for arch in ("dmap", "rma"):
+        dmap.train(dmap.train_config("hopper", arch, 0.3, 0, "smoke"), root, progress=False, log=lambda *_: None)
+    return root
+
+
+def test_a_body_is_evaluated_the_same_alone_or_in_a_batch(trained_cells):
+    actor, _ = dmap.load_policy(dmap.cell_dir(trained_cells, "hopper", "dmap", 0.3, 0))
+    bodies = dmap.load_testset("hopper", 0.3)[0][:3]
+    together = dmap.evaluate_bodies(actor, "hopper", bodies, range(3))
+    alone = dmap.evaluate_bodies(actor, "hopper", bodies[1:2], [1])
+    assert together[0][1] == alone[0][0] and together[1][1] == alone[1][0]
+
+
+def test_rma_phase2_lowers_its_loss_and_keeps_the_oracle_frozen(trained_cells):
+    d = dmap.cell_dir(trained_cells, "hopper", "rma", 0.3, 0)
+    rounds = [r.split(",") for r in (d / "curve.csv").read_text().splitlines()]
+    loss = [float(r[rounds[0].index("regression_loss")]) for r in rounds[1:]]
+    assert len(loss) == 2 and loss[-1] < loss[0]
+    oracle = torch.load(dmap.cell_dir(trained_cells, "hopper", "oracle", 0.3, 0) / "policy.pt", weights_only=True)
+    rma = torch.load(d / "policy.pt", weights_only=True)["actor"]
+    for key, value in oracle["actor"].items():
+        assert torch.equal(rma[f"oracle.{key}"], value), key
+    assert json.loads((d / "meta.json").read_text())["oracle_policy_sha256"] == json.loads(
+        (d.parent.parent.parent / "oracle" / "sigma0.3" / "seed0" / "meta.json").read_text())["policy_sha256"]
+
+
+def test_dmap_ne_uses_the_dmap_weights_and_differs(trained_cells):
+    for arch in ("dmap", "dmap-ne"):
+        dmap.evaluate_cell(trained_cells, "hopper", arch, 0.3, 0, [0.3], n_bodies=3, log=lambda *_: None)
+    files = {a: json.loads(dmap.eval_path(trained_cells, "hopper", a, 0.3, 0, 0.3).read_text())
+             for a in ("dmap", "dmap-ne")}
+    assert files["dmap"]["policy_sha256"] == files["dmap-ne"]["policy_sha256"]
+    assert files["dmap"]["returns"] != files["dmap-ne"]["returns"]
+
+
+def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
+    """Eval files where each body has its own difficulty, shared by every arch and seed."""
+    rng = np.random.default_rng(0)
+    body = rng.normal(1000, 200, n)
+    checksum = dmap.load_testset("hopper", 0.3)[1]
+    for arch, shift in arch_shifts.items():
+        for seed in seeds:
+            returns = np.round(body + shift + rng.normal(0, 20, n), 1)
+            dmap.write_atomic(dmap.eval_path(root, "hopper", arch, 0.3, seed, 0.3), json.dumps(
+                {"returns": returns.tolist(), "testset_sha256": checksum, "profile": "smoke"}))
+
+
+EXPECTED_TCN_DMAP = """**tab:tcn_dmap_iid**: IID performance of TCN and DMAP, mean episode reward ± SEM. Profile `smoke` \
+(600 env steps, UTD 0.25), 2 seed(s) x 100 test bodies per cell; bold: paired t-test p < 0.001.
+
+| σ | Hopper TCN | Hopper DMAP |
+|---|---|---|
+| σ = 0.3 | 1014 ± 14 | **1028 ± 14** |
+"""
+
+
+def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
+    _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 12.0})
+    table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    assert dmap.render_table(table, "md") == EXPECTED_TCN_DMAP
+    _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 2.0})   # a small gap: p > 0.001, no bold
+    table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    res = [dmap.cell_results(tmp_path, "hopper", a, 0.3, [0, 1], 0.3) for a in ("tcn", "dmap")]
+    assert dmap.paired_p(*res) > 1e-3 and not any(bold for _, bold in table["rows"][0])
+    compared = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
+    assert "(paper 1368 ± 20)" in compared["rows"][0][1][0]   # the paper's Hopper TCN at sigma 0.3
+
+
+def test_paper_values_are_typed_in_for_every_cell():
+    paper = dmap.paper_results()
+    assert len(paper) == 4 * 3 * 4 * 6
+    assert paper["hopper", 0.3, 0.3, "tcn"] == (1368.0, 20.0) and paper["ant", 0.1, 0.1, "dmap"] == (2240.0, 11.0)
+
+
+def _tables(root):
+    return {p.name: p.read_text() for p in sorted((root / "tables").iterdir())}
+
+
+def test_reproduce_tiny_grid_trains_caches_and_reevaluates(tmp_path):
+    grid = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simple,oracle", "--sigmas", "0.3",
+            "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance"]
+    first = run_cli(*grid, "--train", "--artifacts", str(tmp_path / "a"))
+    assert first.returncode == 0, first.stderr
+    assert "missing 4" in first.stdout and first.stdout.count(": done") == 4 and "± " in first.stdout
+    tables = _tables(tmp_path / "a")
+    second = run_cli(*grid, "--train", "--artifacts", str(tmp_path / "a"))
+    assert "evaluated 4" in second.stdout and ": done" not in second.stdout
+    assert _tables(tmp_path / "a") == tables and second.stdout.split("\n", 1)[1] == first.stdout.split(
+        "\n", 1)[1].split("[4/4]")[1].split("\n", 1)[1]
+    one = dmap.eval_path(tmp_path / "a", "hopper", "oracle", 0.3, 1, 0.7)
+    stored = one.read_text()
+    one.unlink()
+    third = run_cli(*grid, "--artifacts", str(tmp_path / "a"))
+    assert "trained but not evaluated 1" in third.stdout and "[1/1] hopper/oracle/sigma0.3/seed1: done" in third.stdout
+    assert one.read_text() == stored and _tables(tmp_path / "a") == tables
+    parallel = run_cli(*grid, "--train", "--jobs", "2", "--artifacts", str(tmp_path / "b"))
+    assert parallel.returncode == 0, parallel.stderr
+    assert _tables(tmp_path / "b") == tables
+
+
+def test_reproduce_bad_input_is_one_clear_line(tmp_path):
+    for args, message in ((["--tables", "tab:nope"], "unknown table"), (["--format", "xls"], "unknown format"),
+                          (["--envs", ","], "empty list"), (["--jobs", "0"], "jobs")):
+        out = run_cli("reproduce", *args, "--artifacts", str(tmp_path))
+        assert out.returncode != 0 and message in out.stderr and len(out.stderr.strip().splitlines()) == 1
+    _fixture_results(tmp_path, {"simple": 0.0}, seeds=(0,))
+    path = dmap.eval_path(tmp_path, "hopper", "simple", 0.3, 0, 0.3)
+    path.write_text(path.read_text().replace('"testset_sha256": "', '"testset_sha256": "0'))
+    out = run_cli("reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0", "--artifacts", str(tmp_path))
+    assert out.returncode != 0 and "checksum mismatch" in out.stderr and "Traceback" not in out.stderr
