@@ -1778,7 +1778,9 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print):
 
     Two waves: RMA and DMAP-ne read the Oracle and DMAP cells, so they run after them."""
     check_positive("jobs", jobs)
-    waves = [[c for c in cells if c[1] not in ("rma", "dmap-ne")], [c for c in cells if c[1] in ("rma", "dmap-ne")]]
+    later = ("rma", "dmap-ne")
+    waves = [sorted((c for c in cells if (c[1] in later) == second), key=lambda c: -estimate_cpu_s(c, profile))
+             for second in (False, True)]   # longest first: the last cells to finish are short
     failed, done, total = {}, 0, len(cells)
     with _progress(True, total, "cells") as bar:
         for wave in waves:
