@@ -2,7 +2,8 @@
 
 DMAP: a Distributed Morphological Attention Policy for Learning to Locomote with a
 Changing Body (Chiappa, Marin Vargas, Mathis, NeurIPS 2022). One file, read top to bottom:
-constants and profiles -> morphology and environments -> history -> tables -> CLI.
+constants and profiles -> morphology and environments -> history -> networks -> SAC ->
+replay and training -> evaluation and statistics -> tables and benchmarks -> CLI.
 The specification this file implements is SPEC.md; `python dmap.py --help` lists the commands.
 """
 from __future__ import annotations
@@ -1332,7 +1333,6 @@ def run_meta(cfg, extra):
                                     capture_output=True, text=True, timeout=10).stdout.strip())
     except (OSError, subprocess.SubprocessError):
         commit, dirty = None, None
-    import pybullet
     return {"profile": cfg["profile"], "git_commit": commit, "dmap_py_modified": dirty,
             "host": platform.node(), "cpu": platform.processor() or platform.machine(),
             "versions": {"python": platform.python_version(), "torch": torch.__version__,
@@ -1594,18 +1594,19 @@ EVAL_BATCH = 50  # bodies per policy call, padded: a body's actions never depend
 EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial joint noise)
 
 
-def evaluate_bodies(actor, env_name, bodies, indices, ablate=False):
+def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_BATCH,
+                    max_episode_steps=MAX_EPISODE_STEPS):
     """One deterministic episode, a = tanh(mean), per body; all bodies step together and share
-    one padded policy call per step. Returns (returns, lengths)."""
+    one policy call per step, padded to `batch` rows. Returns (returns, lengths)."""
     n = len(bodies)
-    if not 0 < n <= EVAL_BATCH:
-        raise DmapError(f"evaluate_bodies takes 1..{EVAL_BATCH} bodies, got {n}")
-    envs = [make_env(env_name) for _ in range(n)]
+    if not 0 < n <= batch:
+        raise DmapError(f"evaluate_bodies takes 1..{batch} bodies, got {n}")
+    envs = [make_env(env_name, max_episode_steps=max_episode_steps) for _ in range(n)]
     obs = [env.reset(seed=EVAL_SEED + int(i), options={"morphology": p})[0]
            for env, p, i in zip(envs, bodies, indices)]
-    morphology = torch.zeros(EVAL_BATCH, bodies.shape[1])
+    morphology = torch.zeros(batch, bodies.shape[1])
     morphology[:n] = torch.as_tensor(bodies, dtype=torch.float32)
-    padded = {key: torch.zeros((EVAL_BATCH,) + value.shape) for key, value in obs[0].items()}
+    padded = {key: torch.zeros((batch,) + value.shape) for key, value in obs[0].items()}
     returns, lengths, live = np.zeros(n), np.zeros(n, np.int64), np.ones(n, bool)
     kwargs = {"ablate": True} if ablate else {}
     try:
@@ -2063,6 +2064,70 @@ def bench_joint_controllers(env_name="ant", batch_size=256):
             f"python loop {l:.0f}/s, speed-up {g / l:.1f}x (target >= 3x)")
 
 
+def bench_train(steps=3000, learning_starts=1000):
+    """Whole training runs on hopper: env steps/s of ours (simple, dmap) and of SB3's SAC."""
+    lines, ours = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for arch in ("simple", "dmap"):
+            for utd in (1.0, 0.1):
+                cfg = train_config("hopper", arch, 0.1, 0, "quick", env_steps=steps, learning_starts=learning_starts,
+                                   utd=utd, log_every=steps, checkpoint_every=10 * steps)
+                d = train(cfg, Path(tmp) / f"{arch}{utd}", device="cpu", threads=1, progress=False,
+                          log=lambda *_: None)
+                ours[arch, utd] = steps / json.loads((d / "meta.json").read_text())["wall_s"]
+                lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {ours[arch, utd]:6.0f} env steps/s "
+                             f"({steps} steps, {cfg['num_envs']} env workers, updates from step {learning_starts})")
+    try:
+        from stable_baselines3 import SAC as SB3SAC
+    except ImportError:
+        return lines + ["stable-baselines3 is not installed (pip install stable-baselines3): no SB3 comparison"]
+    for utd in (1.0, 0.1):
+        model = SB3SAC("MlpPolicy", gym.make(GYM_IDS["hopper"], sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
+                       buffer_size=REPLAY_SIZE["hopper"], learning_starts=learning_starts,
+                       batch_size=SAC_HPARAMS["batch_size"], tau=SAC_HPARAMS["tau"], gamma=SAC_HPARAMS["gamma"],
+                       train_freq=round(1 / utd), gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
+                       seed=0, device="cpu")
+        t0 = time.perf_counter()
+        with _quiet_stdout():
+            model.learn(total_timesteps=steps)
+        rate = steps / (time.perf_counter() - t0)
+        lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; ours/SB3 = "
+                     f"{ours['simple', utd] / rate:.2f}x" + (" (target >= 2x)" if utd == 1.0 else ""))
+    return lines
+
+
+def bench_eval(env_name="half_cheetah", n_bodies=100, steps=1000):
+    """100 bodies x 1000 steps: the batched evaluator vs one body at a time (B = 1 policy calls).
+
+    Half Cheetah never terminates early, so both do exactly n_bodies x steps env steps."""
+    torch.manual_seed(0)
+    actor = build_nets("dmap", env_name)[0].eval().requires_grad_(False)
+    bodies = load_testset(env_name, 0.3)[0][:n_bodies]
+    t0 = time.perf_counter()
+    for i in range(0, n_bodies, EVAL_BATCH):
+        evaluate_bodies(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, i + EVAL_BATCH),
+                        max_episode_steps=steps)
+    batched = n_bodies * steps / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(n_bodies):
+        evaluate_bodies(actor, env_name, bodies[i:i + 1], [i], batch=1, max_episode_steps=steps)
+    single = n_bodies * steps / (time.perf_counter() - t0)
+    return [f"eval {env_name} dmap, {n_bodies} bodies x {steps} steps, one process: batched {batched:.0f} env "
+            f"steps/s, one body at a time {single:.0f} env steps/s, ratio {batched / single:.2f}x (target >= 1.5x)"]
+
+
+def bench_grid_jobs(root):
+    """reproduce --train on the tiny smoke grid with --jobs 1 and --jobs 2 (wall clock)."""
+    cells = [("hopper", a, 0.3, k) for a in ("simple", "oracle") for k in (0, 1)]
+    wall = {}
+    for jobs in (1, 2):
+        t0 = time.perf_counter()
+        run_grid(Path(root) / f"jobs{jobs}", cells, "smoke", 3, jobs, True, log=lambda *_: None)
+        wall[jobs] = time.perf_counter() - t0
+    return [f"reproduce --train tiny smoke grid ({len(cells)} cells, 3 test bodies): --jobs 1 {wall[1]:.1f} s, "
+            f"--jobs 2 {wall[2]:.1f} s, speed-up {wall[1] / wall[2]:.2f}x (target >= 1.7x)"]
+
+
 # =============================================================================================
 # 9. Command line
 # Owns the click commands; each one validates its input, then calls the sections above.
@@ -2253,18 +2318,28 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, n_bodies
 
 
 @cli.command()
-@click.option("--what", type=click.Choice(["env", "update"]), default="env", show_default=True)
+@click.option("--what", type=click.Choice(["env", "update", "train", "eval"]), default="env", show_default=True)
 @click.option("--steps", type=click.IntRange(min=1), default=3000, show_default=True,
-              help="Env steps per env (--what env).")
+              help="Env steps per env (--what env) or per run (--what train).")
 def bench(what, steps):
-    """Measure the hot paths side by side in one run, on one core, and print the ratios.
+    """Measure the hot paths side by side in one run and print the ratios.
 
+    env, update and eval run on one core; train and the --jobs comparison of eval use the machine.
     Example: python dmap.py bench --what update
     """
-    with contextlib.suppress(AttributeError, OSError):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})  # one core, as stated
     torch.set_num_threads(1)
-    for line in (bench_env(steps=steps) if what == "env" else bench_update()):
+    if what == "train":
+        lines = bench_train(steps=steps)
+    else:
+        all_cores = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, {min(all_cores)})  # one core, as stated
+        lines = {"env": lambda: bench_env(steps=steps), "update": bench_update, "eval": bench_eval}[what]()
+        os.sched_setaffinity(0, all_cores)
+        if what == "eval":
+            with tempfile.TemporaryDirectory() as tmp:
+                lines += bench_grid_jobs(tmp)
+    click.echo(f"machine: {os.cpu_count()} cores, torch {torch.__version__}, 1 torch thread per process")
+    for line in lines:
         click.echo(line)
 
 

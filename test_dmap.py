@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-import xml.etree.ElementTree as ET
 
 import gymnasium as gym
 import numpy as np
@@ -25,6 +24,11 @@ ENVS = dmap.ENV_NAMES
 def body_files():
     return sorted(f for f in os.listdir("/dev/shm") if f.startswith("dmap_body_")) \
         if os.path.isdir("/dev/shm") else []
+
+
+def run_cli(*args, **kw):
+    return subprocess.run([sys.executable, dmap.__file__, *args], capture_output=True, text=True,
+                          timeout=300, **kw)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -288,70 +292,6 @@ def test_history_is_zero_padded_and_oldest_first():
         np.testing.assert_array_equal(h[:15, dmap.T - k:], np.array(states[t + 1 - k:t + 1]).T)
         np.testing.assert_array_equal(h[15:, dmap.T - k:], np.array(actions[t + 1 - k:t + 1]).T)
         np.testing.assert_array_equal(obs["prev_action"], a)
-
-
-# ---------------------------------------------------------------------------------------------
-# 8. Tables and 9. Command line
-# ---------------------------------------------------------------------------------------------
-
-def run_cli(*args, **kw):
-    return subprocess.run([sys.executable, dmap.__file__, *args], capture_output=True, text=True,
-                          timeout=300, **kw)
-
-
-def test_help_lists_every_command_with_an_example():
-    out = run_cli("--help")
-    assert out.returncode == 0
-    commands = [c for c in dmap.cli.commands]
-    for c in commands:
-        assert c in out.stdout
-        sub = run_cli(c, "--help")
-        assert sub.returncode == 0 and "Example: python dmap.py" in sub.stdout
-
-
-def test_reproduce_without_results_marks_every_cell_missing(tmp_path):
-    out = run_cli("reproduce", "--artifacts", str(tmp_path), "--envs", "hopper,ant", "--seeds", "0-1")
-    assert out.returncode == 0, out.stderr
-    assert "missing: 72" in out.stdout and "—" in out.stdout
-    assert not re.search(r"\d ± \d", out.stdout)  # no number anywhere: nothing was trained
-    for label in dmap.TABLES:
-        assert f"**{label}**" in out.stdout
-        for fmt in dmap.FORMATS:
-            assert (tmp_path / "tables" / f"{label.split(':')[1]}.{fmt}").stat().st_size > 0
-
-
-def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
-    for args in (["reproduce", "--envs", "mouse"], ["reproduce", "--format", "xls"],
-                 ["reproduce", "--sigmas", "0.2"], ["testsets"]):
-        out = run_cli(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run_cli(*args)
-        assert out.returncode != 0 and "Traceback" not in out.stderr
-        assert out.stderr.strip().startswith("Error:") and len(out.stderr.strip().splitlines()) == 1
-
-
-def test_table_cells_from_result_files(tmp_path):
-    """mean +- SEM over (seed, body) episodes and the paired t-test agree with scipy."""
-    from scipy import stats
-    rng = np.random.default_rng(0)
-    checksum = dmap.load_testset("hopper", 0.3)[1]
-    data = {}
-    for arch, shift in (("simple", 0.0), ("oracle", 80.0)):
-        for seed in (0, 1):
-            returns = rng.normal(1000 + shift, 50, 100)
-            data[arch, seed] = returns
-            dmap.write_atomic(dmap.eval_path(tmp_path, "hopper", arch, 0.3, seed, 0.3),
-                              json.dumps({"returns": returns.tolist(), "lengths": [1000] * 100,
-                                          "testset_sha256": checksum, "profile": "smoke"}))
-    table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
-    all_simple = np.concatenate([data["simple", 0], data["simple", 1]])
-    simple_cell, oracle_cell = table["rows"][0][1], table["rows"][0][2]
-    assert simple_cell == (f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}", False)
-    p = stats.ttest_rel((data["simple", 0] + data["simple", 1]) / 2,
-                        (data["oracle", 0] + data["oracle", 1]) / 2).pvalue
-    assert dmap.paired_p({0: data["simple", 0], 1: data["simple", 1]},
-                         {0: data["oracle", 0], 1: data["oracle", 1]}) == pytest.approx(p)
-    assert p < 1e-3 and oracle_cell[1] is True
-    partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
-    assert "(2/3 seeds)" in partial["rows"][0][1][0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -794,3 +734,62 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     path.write_text(path.read_text().replace('"testset_sha256": "', '"testset_sha256": "0'))
     out = run_cli("reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0", "--artifacts", str(tmp_path))
     assert out.returncode != 0 and "checksum mismatch" in out.stderr and "Traceback" not in out.stderr
+
+
+# ---------------------------------------------------------------------------------------------
+# 8. Tables and 9. Command line
+# ---------------------------------------------------------------------------------------------
+
+def test_help_lists_every_command_with_an_example():
+    out = run_cli("--help")
+    assert out.returncode == 0
+    commands = [c for c in dmap.cli.commands]
+    for c in commands:
+        assert c in out.stdout
+        sub = run_cli(c, "--help")
+        assert sub.returncode == 0 and "Example: python dmap.py" in sub.stdout
+
+
+def test_reproduce_without_results_marks_every_cell_missing(tmp_path):
+    out = run_cli("reproduce", "--artifacts", str(tmp_path), "--envs", "hopper,ant", "--seeds", "0-1")
+    assert out.returncode == 0, out.stderr
+    assert "missing 72 " in out.stdout and "—" in out.stdout and "reproduce --train" in out.stdout
+    assert not re.search(r"\d ± \d", out.stdout)  # no number anywhere: nothing was trained
+    for label in dmap.TABLES:
+        assert f"**{label}**" in out.stdout
+        for fmt in dmap.FORMATS:
+            assert (tmp_path / "tables" / f"{label.split(':')[1]}.{fmt}").stat().st_size > 0
+
+
+def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
+    for args in (["reproduce", "--envs", "mouse"], ["reproduce", "--format", "xls"],
+                 ["reproduce", "--sigmas", "0.2"], ["testsets"]):
+        out = run_cli(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run_cli(*args)
+        assert out.returncode != 0 and "Traceback" not in out.stderr
+        assert out.stderr.strip().startswith("Error:") and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_table_cells_from_result_files(tmp_path):
+    """mean +- SEM over (seed, body) episodes and the paired t-test agree with scipy."""
+    from scipy import stats
+    rng = np.random.default_rng(0)
+    checksum = dmap.load_testset("hopper", 0.3)[1]
+    data = {}
+    for arch, shift in (("simple", 0.0), ("oracle", 80.0)):
+        for seed in (0, 1):
+            returns = rng.normal(1000 + shift, 50, 100)
+            data[arch, seed] = returns
+            dmap.write_atomic(dmap.eval_path(tmp_path, "hopper", arch, 0.3, seed, 0.3),
+                              json.dumps({"returns": returns.tolist(), "lengths": [1000] * 100,
+                                          "testset_sha256": checksum, "profile": "smoke"}))
+    table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    all_simple = np.concatenate([data["simple", 0], data["simple", 1]])
+    simple_cell, oracle_cell = table["rows"][0][1], table["rows"][0][2]
+    assert simple_cell == (f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}", False)
+    p = stats.ttest_rel((data["simple", 0] + data["simple", 1]) / 2,
+                        (data["oracle", 0] + data["oracle", 1]) / 2).pvalue
+    assert dmap.paired_p({0: data["simple", 0], 1: data["simple", 1]},
+                         {0: data["oracle", 0], 1: data["oracle", 1]}) == pytest.approx(p)
+    assert p < 1e-3 and oracle_cell[1] is True
+    partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
+    assert "(2/3 seeds)" in partial["rows"][0][1][0]
