@@ -1979,6 +1979,370 @@ def render_table(table, fmt):
     raise DmapError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
 
 
+# --- Figures ----------------------------------------------------------------------------------
+# Each figure reads cached cells only (training happens in `train` / `reproduce --train`); the
+# analyses that need new episodes (attention, UMAP, sweep, adaptation) run the trained policies.
+
+FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep", "adaptation", "bodies")
+ARCH_COLORS = {"simple": "#7f7f7f", "oracle": "#1f77b4", "tcn": "#ff7f0e", "rma": "#9467bd", "dmap": "#2ca02c"}
+WINDOW = 30  # steps per speed average (paper §4.4)
+
+
+class MissingCells(DmapError):
+    """A figure's cells are not trained or evaluated yet (the message lists them)."""
+
+
+def _plt():
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    plt.rcParams.update({"font.size": 8, "axes.titlesize": 9, "axes.spines.top": False,
+                         "axes.spines.right": False, "legend.frameon": False, "figure.dpi": 150,
+                         "figure.constrained_layout.use": True})
+    return plt
+
+
+def save_figure(fig, out_dir, name):
+    """PNG (200 dpi) and PDF, each written atomically."""
+    for ext in ("png", "pdf"):
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format=ext, bbox_inches="tight", dpi=200)
+        write_atomic(Path(out_dir) / f"{name}.{ext}", buffer.getvalue())
+    _plt().close(fig)
+
+
+def _trained(ctx, env_name, arch, sigma):
+    """{seed: cell dir} of the asked seeds trained with ctx's profile; the others are missing."""
+    found, missing = {}, []
+    for seed in ctx["seeds"]:
+        d = cell_dir(ctx["root"], env_name, arch, sigma, seed)
+        try:
+            ok = json.loads((d / "meta.json").read_text())["profile"] == ctx["profile"]
+        except (OSError, ValueError, KeyError):
+            ok = False
+        (found.__setitem__(seed, d) if ok else missing.append(cell_label((env_name, arch, sigma, seed))))
+    return found, missing
+
+
+def _require(missing, what):
+    if missing:
+        shown = ", ".join(missing[:6]) + (f" and {len(missing) - 6} more" if len(missing) > 6 else "")
+        raise MissingCells(f"{what}: missing {shown} (python dmap.py reproduce --train ... fills them)")
+
+
+def _per_body(ctx, env_name, arch, sigma, test_sigma, missing):
+    """Per-body mean return over the asked seeds (None if any seed is missing)."""
+    res = cell_results(ctx["root"], env_name, arch, sigma, ctx["seeds"], test_sigma, ctx["n_bodies"], ctx["profile"])
+    lost = [cell_label((env_name, arch, sigma, k)) + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
+    missing += lost
+    return None if lost else np.mean(list(res.values()), axis=0)
+
+
+def fig_curves(ctx):
+    """Training return (mean of the last 10 episodes) vs env steps, mean ± SEM over seeds."""
+    plt, pairs = _plt(), [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
+    groups = (("simple", "oracle"), ("oracle", "tcn", "dmap"))
+    fig, axes = plt.subplots(len(pairs), 2, figsize=(7, 2.2 * len(pairs)), squeeze=False)
+    missing = []
+    for row, (e, sigma) in enumerate(pairs):
+        for col, archs in enumerate(groups):
+            ax = axes[row, col]
+            for arch in archs:
+                cells, lost = _trained(ctx, e, arch, sigma)
+                missing += lost
+                if lost:
+                    continue
+                curves = [np.genfromtxt(d / "curve.csv", delimiter=",", names=True) for d in cells.values()]
+                n = min(len(c) for c in curves)
+                y = np.array([c["train_return"][:n] for c in curves])
+                x, mean = curves[0]["env_step"][:n], np.nanmean(y, 0)
+                sem = np.nanstd(y, 0, ddof=1) / np.sqrt(len(y)) if len(y) > 1 else np.zeros_like(mean)
+                ax.plot(x, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], lw=1.2)
+                ax.fill_between(x, mean - sem, mean + sem, color=ARCH_COLORS[arch], alpha=0.25, lw=0)
+            ax.set(title=f"{ENV_LABELS[e]}, σ = {sigma}", xlabel="env steps", ylabel="training return")
+            ax.legend(loc="upper left")
+    _require(missing, "learning curves")
+    fig.suptitle(f"Learning curves, mean ± SEM over {len(ctx['seeds'])} seed(s), profile {ctx['profile']}")
+    return fig
+
+
+def sigmoid(x, top, scale, centre, bottom):
+    """A decreasing logistic curve: top + bottom at x << centre, bottom at x >> centre."""
+    return bottom + top / (1.0 + np.exp((x - centre) / scale))
+
+
+def fit_sigmoid(x, y):
+    """Least-squares sigmoid parameters (scipy.optimize.curve_fit), or None when it fails."""
+    from scipy.optimize import curve_fit
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    p0 = [np.ptp(y) or 1.0, (np.ptp(x) or 1.0) / 5, np.median(x), y.min()]
+    try:
+        return curve_fit(sigmoid, x, y, p0=p0, maxfev=20_000)[0]
+    except (RuntimeError, ValueError):
+        return None
+
+
+def fig_intensity(ctx):
+    """Return vs ||p|| of every IID and OOD test body (a point per body, mean over seeds)."""
+    plt, pairs = _plt(), [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
+    fig, axes = plt.subplots(1, len(pairs), figsize=(3.2 * len(pairs), 2.6), squeeze=False)
+    missing = []
+    for ax, (e, sigma) in zip(axes[0], pairs):
+        for arch in ("oracle", "tcn", "dmap"):
+            xs, ys = [], []
+            for test_sigma in SIGMAS_TEST:
+                r = _per_body(ctx, e, arch, sigma, test_sigma, missing)
+                if r is not None:
+                    xs.append(np.linalg.norm(load_testset(e, test_sigma)[0][:len(r)], axis=1))
+                    ys.append(r)
+            if len(xs) < len(SIGMAS_TEST):
+                continue
+            x, y = np.concatenate(xs), np.concatenate(ys)
+            ax.scatter(x, y, s=4, alpha=0.4, color=ARCH_COLORS[arch], lw=0)
+            params = fit_sigmoid(x, y)
+            if params is not None:
+                grid = np.linspace(x.min(), x.max(), 200)
+                ax.plot(grid, sigmoid(grid, *params), color=ARCH_COLORS[arch], label=ARCH_LABELS[arch])
+        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}", xlabel="perturbation ||p||", ylabel="return")
+        ax.legend()
+    _require(missing, "reward vs perturbation intensity")
+    return fig
+
+
+def fig_normalised(ctx):
+    """Per-body return / Oracle's return, DMAP and TCN, IID (test σ = train σ) and OOD."""
+    plt, pairs = _plt(), [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
+    fig, axes = plt.subplots(1, len(pairs), figsize=(3.2 * len(pairs), 2.6), squeeze=False)
+    missing = []
+    for ax, (e, sigma) in zip(axes[0], pairs):
+        data, labels = [], []
+        for split in ("IID", "OOD"):
+            tests = [sigma] if split == "IID" else [t for t in SIGMAS_TEST if t != sigma]
+            for arch in ("dmap", "tcn"):
+                ratios = []
+                for t in tests:
+                    r, oracle = _per_body(ctx, e, arch, sigma, t, missing), _per_body(ctx, e, "oracle", sigma, t, missing)
+                    if r is not None and oracle is not None:
+                        ratios.append(r / np.where(np.abs(oracle) < 1e-6, np.nan, oracle))
+                if len(ratios) == len(tests):
+                    data.append(np.concatenate(ratios)[np.isfinite(np.concatenate(ratios))])
+                    labels.append(f"{ARCH_LABELS[arch]}\n{split}")
+        if data:
+            parts = ax.violinplot(data, showmedians=True)
+            for body, label in zip(parts["bodies"], labels):
+                body.set_color(ARCH_COLORS["dmap" if label.startswith("DMAP") else "tcn"])
+            ax.set_xticks(range(1, len(labels) + 1), labels)
+        ax.axhline(1.0, color="k", lw=0.6, ls="--")
+        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}", ylabel="return / Oracle return")
+    _require(missing, "Oracle-normalised rewards")
+    return fig
+
+
+def com_xy(env):
+    """The robot's centre of mass on the floor plane (link masses from PyBullet)."""
+    u = env.unwrapped
+    client, body = u._p, u.robot.objects[0]
+    links = list(range(client.getNumJoints(body)))
+    if getattr(u, "_masses", (None,))[0] != body:
+        u._masses = (body, np.array([client.getDynamicsInfo(body, j)[0] for j in [-1] + links]))
+    xyz = [client.getBasePositionAndOrientation(body)[0]] + [s[0] for s in client.getLinkStates(body, links)]
+    m = u._masses[1]
+    return (m[:, None] * np.array(xyz)[:, :2]).sum(0) / m.sum()
+
+
+def trace_episode(actor, env_name, body, seed, max_steps, switch=None):
+    """One deterministic episode recording per step: K (DMAP), the (s, a) pair, reward and the
+    centre-of-mass speed; `switch=(t, p2)` calls set_morphology(p2) at step t."""
+    env = make_env(env_name, max_episode_steps=max_steps)
+    obs, _ = env.reset(seed=seed, options={"morphology": body})
+    morphology = torch.as_tensor(np.asarray(body, np.float32))[None]
+    out = {"K": [], "x": [], "reward": [], "speed": []}
+    dt = env.unwrapped.scene.dt
+    pos = com_xy(env)
+    for t in range(max_steps):
+        if switch is not None and t == switch[0]:
+            env.unwrapped.set_morphology(switch[1])
+            morphology = torch.as_tensor(np.asarray(switch[1], np.float32))[None]
+            pos = com_xy(env)
+        batch = {k: torch.as_tensor(v)[None] for k, v in obs.items()} | {"morphology": morphology}
+        with torch.no_grad():
+            mean, _, extra = actor(pick(batch, actor))
+        action = torch.tanh(mean[0]).numpy()
+        out["x"].append(np.concatenate([obs["state"], action]))
+        if "K" in extra:
+            out["K"].append(extra["K"][0].numpy())
+        obs, reward, terminated, truncated, _ = env.step(action)
+        new = com_xy(env)
+        out["speed"].append(float(np.linalg.norm(new - pos) / dt))
+        out["reward"].append(reward)
+        pos = new
+        if terminated or truncated:
+            break
+    env.close()
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def _actors(ctx, env_name, arch, sigma, missing):
+    cells, lost = _trained(ctx, env_name, arch, sigma)
+    missing += lost
+    return [load_policy(d)[0] for d in cells.values()] if not lost else []
+
+
+def fig_attention(ctx):
+    """Mean attention K over time and IID test bodies (and seeds), one heatmap per env."""
+    plt, sigma = _plt(), ctx["sigmas"][0]
+    fig, axes = plt.subplots(1, len(ctx["envs"]), figsize=(3.6 * len(ctx["envs"]), 5), squeeze=False)
+    missing = []
+    for ax, e in zip(axes[0], ctx["envs"]):
+        actors = _actors(ctx, e, "dmap", sigma, missing)
+        if not actors:
+            continue
+        bodies = load_testset(e, sigma)[0][:ctx["n_bodies"]]
+        K = np.mean([trace_episode(a, e, p, EVAL_SEED + i, ctx["episode_steps"])["K"].mean(0)
+                     for a in actors for i, p in enumerate(bodies)], axis=0)
+        im = ax.imshow(K, aspect="auto", cmap="viridis")
+        ax.set_yticks(range(K.shape[0]), STATE_NAMES[e] + tuple(f"a: {n}" for n in ACTION_NAMES[e]), fontsize=6)
+        ax.set_xticks(range(K.shape[1]), ACTION_NAMES[e], rotation=60, ha="right", fontsize=6)
+        ax.set_title(f"{ENV_LABELS[e]}, σ = {sigma}: mean K")
+        fig.colorbar(im, ax=ax, fraction=0.05)
+    _require(missing, "attention heatmaps")
+    return fig
+
+
+def tangling(x, eps=None):
+    """Russo et al. (2018): Q(t) = max_t' ||dx_t - dx_t'||^2 / (||x_t - x_t'||^2 + eps), per t.
+
+    dx is the one-step difference; eps defaults to 0.1 x the mean squared norm of centred x."""
+    x = np.asarray(x, float).reshape(len(x), -1)
+    dx, x = np.diff(x, axis=0), x[:-1]
+    if eps is None:
+        eps = 0.1 * np.mean(np.sum((x - x.mean(0)) ** 2, axis=1))
+    num = np.sum((dx[:, None] - dx[None]) ** 2, axis=-1)
+    den = np.sum((x[:, None] - x[None]) ** 2, axis=-1) + eps
+    return (num / den).max(axis=1)
+
+
+def _embed(data):
+    """2-D embedding: UMAP when umap-learn is installed, else PCA (said in the title)."""
+    try:
+        import umap
+        return umap.UMAP(n_components=2, random_state=0).fit_transform(data), "UMAP"
+    except ImportError:
+        centred = data - data.mean(0)
+        return centred @ np.linalg.svd(centred, full_matrices=False)[2][:2].T, "PCA"
+
+
+def fig_umap(ctx):
+    """K(t) and the (s, a) inputs of one episode for 3 bodies, embedded in 2-D, with tangling Q;
+    and Q(attention) vs Q(inputs), one point per IID test body."""
+    plt, e, sigma = _plt(), ctx["envs"][0], ctx["sigmas"][0]
+    missing = []
+    actors = _actors(ctx, e, "dmap", sigma, missing)
+    _require(missing, "UMAP / tangling")
+    bodies = load_testset(e, sigma)[0][:max(3, ctx["n_bodies"])]
+    traces = [trace_episode(actors[0], e, p, EVAL_SEED + i, ctx["episode_steps"]) for i, p in enumerate(bodies)]
+    fig, axes = plt.subplots(1, 3, figsize=(10, 3))
+    for ax, key, title in ((axes[0], "K", "attention K(t)"), (axes[1], "x", "inputs (s_t, a_t)")):
+        series = [tr[key].reshape(len(tr[key]), -1) for tr in traces[:3]]
+        points, method = _embed(np.concatenate(series))
+        start = 0
+        for i, s in enumerate(series):
+            q = tangling(s).mean() if len(s) > 2 else float("nan")
+            ax.plot(*points[start:start + len(s)].T, lw=0.8, label=f"body {i}: mean Q = {q:.3g}")
+            start += len(s)
+        ax.set(title=f"{title}, {method}", xticks=[], yticks=[])
+        ax.legend(fontsize=6)
+    q = np.array([[tangling(tr["x"]).mean(), tangling(tr["K"].reshape(len(tr["K"]), -1)).mean()]
+                  for tr in traces if len(tr["x"]) > 2])
+    axes[2].scatter(*q.T, s=8, color=ARCH_COLORS["dmap"])
+    axes[2].set(xlabel="mean Q of the inputs", ylabel="mean Q of the attention", title="tangling, per test body")
+    note = "" if method == "UMAP" else " (umap-learn is not installed: PCA instead; pip install umap-learn)"
+    fig.suptitle(f"{ENV_LABELS[e]}, σ = {sigma}, DMAP seed {ctx['seeds'][0]}{note}")
+    return fig
+
+
+def fig_limb_sweep(ctx):
+    """Ant: one leg shortened from 0 % to 100 % (p = -1 leaves a stub), DMAP return ± SEM."""
+    plt, sigma = _plt(), ctx["sigmas"][0]
+    missing = []
+    actors = _actors(ctx, "ant", "dmap", sigma, missing)
+    _require(missing, "ant limb sweep")
+    names = MORPHOLOGY_NAMES["ant"]
+    legs = [n for n in names if n.endswith("_leg_length")]
+    fractions = np.linspace(0, 1, ctx["sweep_points"])
+    bodies = np.zeros((len(legs) * len(fractions), len(names)))
+    for i, leg in enumerate(legs):
+        bodies[i * len(fractions):(i + 1) * len(fractions), names.index(leg)] = -fractions
+    returns = np.array([np.concatenate([evaluate_bodies(a, "ant", bodies[i:i + EVAL_BATCH], [EVAL_SEED] * len(
+        bodies[i:i + EVAL_BATCH]), max_episode_steps=ctx["episode_steps"])[0] for i in range(0, len(bodies), EVAL_BATCH)])
+        for a in actors]).reshape(len(actors), len(legs), len(fractions))
+    fig, ax = plt.subplots(figsize=(4, 2.8))
+    for i, leg in enumerate(legs):
+        mean = returns[:, i].mean(0)
+        sem = returns[:, i].std(0, ddof=1) / np.sqrt(len(actors)) if len(actors) > 1 else 0 * mean
+        ax.errorbar(100 * fractions, mean, yerr=sem, marker="o", ms=3, capsize=2, label=leg.replace("_length", ""))
+    ax.set(xlabel="leg shortened by (%)", ylabel="DMAP return", title=f"Ant, DMAP trained at σ = {sigma}")
+    ax.legend()
+    return fig
+
+
+def _windows(speed, n):
+    """Speed averaged over consecutive WINDOW-step windows, NaN-padded to n windows."""
+    w = np.full(n, np.nan)
+    k = min(n, len(speed) // WINDOW)
+    w[:k] = speed[:k * WINDOW].reshape(k, WINDOW).mean(1)
+    return w
+
+
+def fig_adaptation(ctx):
+    """Centre-of-mass speed per 30-step window, RMA vs DMAP: from rest with an unseen (test) body,
+    and after set_morphology to another test body in mid-episode (beyond the paper)."""
+    plt, e, sigma = _plt(), ctx["envs"][0], ctx["sigmas"][0]
+    missing = []
+    actors = {arch: _actors(ctx, e, arch, sigma, missing) for arch in ("rma", "dmap")}
+    _require(missing, "adaptation speed")
+    steps, n = ctx["episode_steps"], ctx["episode_steps"] // WINDOW
+    bodies = load_testset(e, sigma)[0][:max(2, ctx["n_bodies"])]
+    fig, axes = plt.subplots(1, 2, figsize=(7.5, 2.8), sharey=True)
+    for arch, arch_actors in actors.items():
+        for ax, switch in ((axes[0], False), (axes[1], True)):
+            w = np.array([_windows(trace_episode(a, e, p, EVAL_SEED + i, steps, switch=(
+                steps // 2, bodies[(i + 1) % len(bodies)]) if switch else None)["speed"], n)
+                for a in arch_actors for i, p in enumerate(bodies)])
+            mean = np.nanmean(w, 0)
+            t = WINDOW * (np.arange(n) + 0.5)
+            ax.plot(t, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], marker="o", ms=2)
+            ax.fill_between(t, mean - np.nanstd(w, 0) / np.sqrt(len(w)), mean + np.nanstd(w, 0) / np.sqrt(len(w)),
+                            color=ARCH_COLORS[arch], alpha=0.25, lw=0)
+    axes[0].set(title=f"{ENV_LABELS[e]}: from rest, unseen body", xlabel="step", ylabel="COM speed (m/s)")
+    axes[1].axvline(steps // 2, color="k", lw=0.6, ls="--")
+    axes[1].set(title="body switched mid-episode (set_morphology)", xlabel="step")
+    axes[0].legend()
+    return fig
+
+
+def fig_bodies(ctx):
+    """The stock body and three perturbed bodies at σ = 0.5 per env (PyBullet's CPU renderer)."""
+    plt = _plt()
+    fig, axes = plt.subplots(len(ENV_NAMES), 4, figsize=(8, 1.7 * len(ENV_NAMES)))
+    for row, e in zip(axes, ENV_NAMES):
+        env = gym.make(GYM_IDS[e], sigma=0.5, render_mode="rgb_array")
+        for col, ax in enumerate(row):
+            options = {"morphology": np.zeros(len(MORPHOLOGY_NAMES[e]))} if col == 0 else None
+            with _quiet_stdout():
+                _, info = env.reset(seed=10 * ENV_NAMES.index(e) + col, options=options)
+            ax.imshow(env.render())
+            ax.set(xticks=[], yticks=[], title="stock" if col == 0 else f"||p|| = {np.linalg.norm(info['morphology']):.2f}")
+        row[0].set_ylabel(ENV_LABELS[e])
+        env.close()
+    return fig
+
+
+FIGURE_FUNCS = {"curves": fig_curves, "intensity": fig_intensity, "normalised": fig_normalised,
+                "attention": fig_attention, "umap": fig_umap, "limb_sweep": fig_limb_sweep,
+                "adaptation": fig_adaptation, "bodies": fig_bodies}
+
+
 def bench_env(steps=3000, block=500, n_resets=20):
     """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
     lines = []
@@ -2315,6 +2679,42 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, n_bodies
         for cell, error in failed.items():
             click.echo(f"failed: {cell_label(cell)}: {error}", err=True)
         raise DmapError(f"{len(failed)} of {len(todo)} cells failed (listed above); rerun to retry them")
+
+
+@cli.command()
+@click.option("--which", default=",".join(FIGURES), show_default=True)
+@click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
+@click.option("--envs", default="hopper", show_default=True)
+@click.option("--sigmas", default="0.3", show_default=True, help="Training sigmas (the first one for the "
+              "attention, UMAP, sweep and adaptation analyses).")
+@click.option("--seeds", default="0-2", show_default=True)
+@click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE, show_default=True,
+              help="Test bodies per test set (eval files of that size; analyses run that many).")
+@click.option("--episode-steps", type=click.IntRange(WINDOW, MAX_EPISODE_STEPS), default=MAX_EPISODE_STEPS,
+              show_default=True, help="Episode length of the analyses that run the policies.")
+@click.option("--sweep-points", type=click.IntRange(2, 21), default=6, show_default=True)
+@click.option("--out", type=click.Path(file_okay=False), help="Default: <artifacts>/figures.")
+@ARTIFACTS_OPTION
+def figures(which, profile, envs, sigmas, seeds, n_bodies, episode_steps, sweep_points, out, artifacts):
+    """Build the paper's figures (PNG + PDF) from the cached cells; lists what is missing.
+
+    Example: python dmap.py figures --envs hopper --sigmas 0.3 --seeds 0-2 --which curves,attention
+    """
+    ctx = {"root": artifacts, "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
+           "sigmas": _list(sigmas, float, SIGMAS_TRAIN, "sigma"), "seeds": _list(seeds, int, what="seed"),
+           "n_bodies": n_bodies, "episode_steps": episode_steps, "sweep_points": sweep_points}
+    out = Path(out or Path(artifacts) / "figures")
+    torch.set_num_threads(1)
+    failed = []
+    for name in _list(which, str, FIGURES, "figure"):
+        try:
+            save_figure(FIGURE_FUNCS[name](ctx), out, name)
+            click.echo(f"{name}: wrote {out / name}.png and .pdf")
+        except MissingCells as e:
+            failed.append(name)
+            click.echo(f"{name}: not built, {e}", err=True)
+    if failed:
+        raise DmapError(f"{len(failed)} figure(s) not built ({', '.join(failed)}): their cells are missing")
 
 
 @cli.command()

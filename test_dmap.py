@@ -793,3 +793,45 @@ def test_table_cells_from_result_files(tmp_path):
     assert p < 1e-3 and oracle_cell[1] is True
     partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
     assert "(2/3 seeds)" in partial["rows"][0][1][0]
+
+
+# --- Figures ------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def figure_grid(tmp_path_factory):
+    """Smoke cells, one seed: hopper sigma 0.3 (every arch, evaluated on 3 bodies) and ant dmap."""
+    root = tmp_path_factory.mktemp("figures")
+    cells = [("hopper", a, 0.3, 0) for a in ("simple", "oracle", "tcn", "dmap", "rma")] + [("ant", "dmap", 0.3, 0)]
+    assert not dmap.run_grid(root, cells, "smoke", 3, 1, True, log=lambda *_: None)
+    return root
+
+
+def test_every_figure_builds_from_a_smoke_grid(figure_grid):
+    out = run_cli("figures", "--profile", "smoke", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0",
+                  "--bodies", "3", "--episode-steps", "60", "--sweep-points", "2", "--artifacts", str(figure_grid))
+    assert out.returncode == 0, out.stderr
+    for name in dmap.FIGURES:
+        for ext in ("png", "pdf"):
+            assert (figure_grid / "figures" / f"{name}.{ext}").stat().st_size > 1000, (name, ext)
+
+
+def test_a_figure_with_missing_cells_says_which_and_the_others_build(tmp_path):
+    out = run_cli("figures", "--which", "curves,bodies", "--profile", "smoke", "--seeds", "0",
+                  "--artifacts", str(tmp_path))
+    assert out.returncode != 0 and "hopper/simple/sigma0.3/seed0" in out.stderr and "Traceback" not in out.stderr
+    assert (tmp_path / "figures" / "bodies.png").exists() and not (tmp_path / "figures" / "curves.png").exists()
+
+
+def test_tangling_matches_a_hand_computed_value():
+    x = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])   # dx: (1,0), (0,1), (-1,0)
+    q = dmap.tangling(x, eps=0.5)
+    # t = 0: vs t' = 2, ||dx0 - dx2||^2 = 4, ||x0 - x2||^2 = 2 -> 4 / 2.5 = 1.6 (the max)
+    assert q[0] == pytest.approx(1.6) and q.shape == (3,)
+    assert q[1] == pytest.approx(max(2 / (1 + 0.5), 2 / (1 + 0.5)))
+
+
+def test_sigmoid_fit_recovers_known_parameters():
+    x = np.linspace(0, 3, 200)
+    true = (1500.0, 0.3, 1.2, 100.0)
+    y = dmap.sigmoid(x, *true) + np.random.default_rng(0).normal(0, 5, x.size)
+    np.testing.assert_allclose(dmap.fit_sigmoid(x, y), true, rtol=0.05)
