@@ -1136,6 +1136,10 @@ class Replay:
 
 # --- Env workers ------------------------------------------------------------------------------
 
+# How env workers start: fork is instant; a Ray task (a threaded process) sets "forkserver".
+ENV_WORKER_START = "fork"
+
+
 def _worker_env(env_name, sigma, max_episode_steps):
     """Runs in each worker process: Ctrl-C reaches only the trainer, which checkpoints and stops us."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -1148,7 +1152,7 @@ class Rollout:
 
     def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS):
         fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps)] * n_envs
-        self.envs = gym.vector.AsyncVectorEnv(fns, context="fork",
+        self.envs = gym.vector.AsyncVectorEnv(fns, context=ENV_WORKER_START,
                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         self.obs, info = self.envs.reset(seed=seed)
         self.morphology = info["morphology"].astype(np.float32)
@@ -1349,15 +1353,35 @@ def _progress(enabled, length, label):
                              item_show_func=lambda info: info)
 
 
+@contextlib.contextmanager
+def cell_lock(d, log=print):
+    """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
+    import fcntl
+    d.mkdir(parents=True, exist_ok=True)
+    with open(d / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"{d}: another process is training this cell, waiting for it")
+            fcntl.flock(f, fcntl.LOCK_EX)
+        yield
+
+
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
     """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
     d = cell_dir(root, cfg["env"], cfg["arch"], cfg["sigma"], cfg["seed"])
-    status = "new" if force else cell_status(d, cfg)
-    if status == "done":
-        log(f"{d}: already trained with this config, skipped (--force retrains)")
-        return d
-    if cfg["arch"] == "rma":
-        return train_rma(cfg, root, device, threads, force, progress, log)
+    with cell_lock(d, log):
+        status = "new" if force else cell_status(d, cfg)
+        if status == "done":
+            log(f"{d}: already trained with this config, skipped (--force retrains)")
+            return d
+        if cfg["arch"] == "rma":
+            return train_rma(cfg, root, device, threads, force, progress, log)
+        return train_sac(cfg, d, status, device, threads, progress, log)
+
+
+def train_sac(cfg, d, status, device, threads, progress, log):
+    """The SAC loop of one cell (the caller holds its lock and decided new / resume)."""
     device = pick_device(device)
     torch.set_num_threads(check_positive("threads", threads))
     torch.manual_seed(cfg["seed"])
@@ -1752,6 +1776,8 @@ def cell_state(root, cell, profile, n_bodies):
 def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: None):
     """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it."""
     env_name, arch, sigma, seed = cell
+    if os.environ.get("DMAP_FAIL_CELL") == cell_label(cell):   # test hook: a failing cell
+        raise RuntimeError("DMAP_FAIL_CELL asked this cell to fail")
     source = "dmap" if arch == "dmap-ne" else arch
     if train_missing:
         train(train_config(env_name, source, sigma, seed, profile), root, device="cpu", threads=1,
@@ -1774,9 +1800,63 @@ def cell_label(cell):
     return f"{env_name}/{arch}/sigma{sigma}/seed{seed}"
 
 
-def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print):
-    """Fill the cells (train + eval, or eval only) in `jobs` processes; {cell: error} of failures.
+def _local_map(tasks, jobs):
+    """(task, error) as cells finish, in `jobs` spawned processes (in this one when jobs = 1)."""
+    if jobs == 1 or len(tasks) <= 1:
+        yield from ((t, _fill_cell_task(t)) for t in tasks)
+        return
+    import concurrent.futures
+    with _process_pool(min(jobs, len(tasks))) as pool:
+        futures = {pool.submit(_fill_cell_task, t): t for t in tasks}
+        try:
+            for future in concurrent.futures.as_completed(futures):
+                yield futures[future], future.result()
+        finally:
+            pool.shutdown(cancel_futures=True)
 
+
+def _ray_cell(dmap_root, task):
+    """A Ray task: import dmap.py from its path (the same on every node) and fill one cell."""
+    import sys as _sys
+    _sys.path.insert(0, dmap_root)
+    import dmap as _dmap
+    _dmap.ENV_WORKER_START = "forkserver"
+    return _dmap._fill_cell_task(task)
+
+
+def _ray_map(tasks, cpus_per_cell):
+    """(task, error) as cells finish, one Ray task per cell; a killed worker is a failed cell."""
+    import ray
+    remote = ray.remote(num_cpus=cpus_per_cell, max_retries=0)(_ray_cell)
+    refs = {remote.remote(str(ROOT), t): t for t in tasks}
+    pending = list(refs)
+    while pending:
+        ready, pending = ray.wait(pending, num_returns=1)
+        try:
+            error = ray.get(ready[0])
+        except Exception as e:  # noqa: BLE001  (RayTaskError, WorkerCrashedError, ...)
+            error = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+        yield refs[ready[0]], error
+
+
+def start_ray(address):
+    """Connect to a Ray cluster (an address, or 'auto'), or start a local one (None / 'local')."""
+    try:
+        import ray
+    except ImportError:
+        raise DmapError("--executor ray needs Ray: pip install -r requirements-ray.txt") from None
+    if not ray.is_initialized():
+        env = {k: os.environ[k] for k in ("DMAP_FAIL_CELL",) if k in os.environ}
+        ray.init(address=None if address in (None, "local") else address, include_dashboard=False,
+                 log_to_driver=False, runtime_env={"env_vars": env} if env else None)
+    return ray
+
+
+def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, executor="local",
+             cpus_per_cell=1):
+    """Fill the cells (train + eval, or eval only); {cell: error} of the ones that failed.
+
+    executor "local": `jobs` processes here; "ray": one Ray task per cell (start_ray first).
     Two waves: RMA and DMAP-ne read the Oracle and DMAP cells, so they run after them."""
     check_positive("jobs", jobs)
     later = ("rma", "dmap-ne")
@@ -1786,23 +1866,15 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print):
     with _progress(True, total, "cells") as bar:
         for wave in waves:
             tasks = [(root, c, profile, n_bodies, train_missing) for c in wave]
-            if jobs == 1 or len(tasks) <= 1:
-                outcomes = (_fill_cell_task(t) for t in tasks)
-                pool = None
-            else:
-                pool = _process_pool(min(jobs, len(tasks)))
-                outcomes = pool.map(_fill_cell_task, tasks)
-            try:
-                for cell, error in zip(wave, outcomes):
-                    done += 1
-                    if error is not None:
-                        failed[cell] = error
-                    log(f"[{done}/{total}] {cell_label(cell)}: {'FAILED: ' + error if error else 'done'}")
-                    if bar is not None:
-                        bar.update(1)
-            finally:
-                if pool is not None:
-                    pool.shutdown(cancel_futures=True)
+            outcomes = _ray_map(tasks, cpus_per_cell) if executor == "ray" else _local_map(tasks, jobs)
+            for task, error in outcomes:
+                done += 1
+                if error is not None:
+                    failed[task[1]] = error
+                log(f"[{done}/{total}] {cell_label(task[1])}: {'FAILED: ' + error if error else 'done'} "
+                    f"({done - len(failed)} done, {len(failed)} failed, {total - done} running or queued)")
+                if bar is not None:
+                    bar.update(1)
     return failed
 
 
@@ -2635,15 +2707,18 @@ def ablate(**kw):
 @click.option("--seeds", default="0-4", show_default=True, help="A range 0-4 or a list 0,1,2.")
 @click.option("--train/--no-train", "train_missing", default=False, show_default=True,
               help="Train and evaluate the missing cells (else: evaluate what is trained, print the rest).")
-@click.option("--jobs", type=int, default=1, show_default=True, help="Cells in parallel (processes).")
+@click.option("--jobs", type=int, default=1, show_default=True, help="Cells in parallel (local executor).")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--address", help="Ray cluster address (ray executor): 'auto', host:port, or 'local' (default).")
+@click.option("--cpus-per-cell", type=int, default=1, show_default=True, help="Ray CPUs reserved per cell.")
 @click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE,
               show_default=True, help="Test bodies per test set (fewer: a quick look, its own cells).")
 @click.option("--format", "formats", default="md,tex,csv", show_default=True)
 @click.option("--tables", default=",".join(TABLES), show_default=True)
 @click.option("--compare-paper", is_flag=True, help="Print the paper's mean ± SEM beside each cell.")
 @ARTIFACTS_OPTION
-def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, n_bodies, formats, tables,
-              compare_paper, artifacts):
+def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor, address, cpus_per_cell,
+              n_bodies, formats, tables, compare_paper, artifacts):
     """Rebuild every paper table from the cached cells; --train fills the missing ones first.
 
     Example: python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2 --train --jobs 2
@@ -2664,7 +2739,12 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, n_bodies
                f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
                f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)")
     todo = [c for c in cells if state[c] == "trained" or (train_missing and state[c] == "missing")]
-    failed = run_grid(artifacts, todo, profile, n_bodies, jobs, train_missing, log=click.echo) if todo else {}
+    check_positive("cpus-per-cell", cpus_per_cell)
+    if todo and executor == "ray":
+        start_ray(address)
+        artifacts = str(Path(artifacts).resolve())   # the path every node sees
+    failed = run_grid(artifacts, todo, profile, n_bodies, jobs, train_missing, log=click.echo, executor=executor,
+                      cpus_per_cell=cpus_per_cell) if todo else {}
     out = Path(artifacts) / "tables"
     for label in labels:
         table = build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies, compare_paper)

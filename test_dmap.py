@@ -736,6 +736,39 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     assert out.returncode != 0 and "checksum mismatch" in out.stderr and "Traceback" not in out.stderr
 
 
+TINY = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simple,oracle", "--sigmas", "0.3",
+        "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance", "--train"]
+
+
+def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
+    pytest.importorskip("ray")
+    local = run_cli(*TINY, "--artifacts", str(tmp_path / "local"))
+    assert local.returncode == 0, local.stderr
+    env = dict(os.environ, DMAP_FAIL_CELL="hopper/oracle/sigma0.3/seed1")
+    first = run_cli(*TINY, "--executor", "ray", "--address", "local", "--artifacts", str(tmp_path / "ray"), env=env)
+    assert first.returncode != 0 and "hopper/oracle/sigma0.3/seed1: FAILED" in first.stdout
+    assert first.stdout.count(": done") == 3 and "1 of 4 cells failed" in first.stderr
+    second = run_cli(*TINY, "--executor", "ray", "--artifacts", str(tmp_path / "ray"))
+    assert second.returncode == 0, second.stderr
+    assert "missing 1 " in second.stdout and "[1/1] hopper/oracle/sigma0.3/seed1: done" in second.stdout
+    assert _tables(tmp_path / "ray") == _tables(tmp_path / "local")
+
+
+def test_two_drivers_on_one_artifacts_directory(tmp_path):
+    procs = [subprocess.Popen([sys.executable, dmap.__file__, *TINY, "--artifacts", str(tmp_path)],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    for arch in ("simple", "oracle"):
+        for seed in (0, 1):
+            d = dmap.cell_dir(tmp_path, "hopper", arch, 0.3, seed)
+            dmap.load_policy(d)
+            steps = [r.split(",")[0] for r in (d / "curve.csv").read_text().splitlines()[1:]]
+            assert steps == [str(s) for s in range(100, 601, 100)]
+    tables = _tables(tmp_path)
+    assert run_cli(*TINY, "--artifacts", str(tmp_path)).returncode == 0 and _tables(tmp_path) == tables
+
+
 # ---------------------------------------------------------------------------------------------
 # 8. Tables and 9. Command line
 # ---------------------------------------------------------------------------------------------
