@@ -2154,12 +2154,18 @@ def fit_sigmoid(x, y):
         return None
 
 
+def _env_sigma_panels(ctx):
+    """One row of panels, one per (env, training sigma): (figure, [(axes, (env, sigma))])."""
+    pairs = [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
+    fig, axes = _plt().subplots(1, len(pairs), figsize=(3.2 * len(pairs), 2.6), squeeze=False)
+    return fig, list(zip(axes[0], pairs))
+
+
 def fig_intensity(ctx):
     """Return vs ||p|| of every IID and OOD test body (a point per body, mean over seeds)."""
-    plt, pairs = _plt(), [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
-    fig, axes = plt.subplots(1, len(pairs), figsize=(3.2 * len(pairs), 2.6), squeeze=False)
+    fig, panels = _env_sigma_panels(ctx)
     missing = []
-    for ax, (e, sigma) in zip(axes[0], pairs):
+    for ax, (e, sigma) in panels:
         for arch in ("oracle", "tcn", "dmap"):
             xs, ys = [], []
             for test_sigma in SIGMAS_TEST:
@@ -2183,10 +2189,9 @@ def fig_intensity(ctx):
 
 def fig_normalised(ctx):
     """Per-body return / Oracle's return, DMAP and TCN, IID (test σ = train σ) and OOD."""
-    plt, pairs = _plt(), [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
-    fig, axes = plt.subplots(1, len(pairs), figsize=(3.2 * len(pairs), 2.6), squeeze=False)
+    fig, panels = _env_sigma_panels(ctx)
     missing = []
-    for ax, (e, sigma) in zip(axes[0], pairs):
+    for ax, (e, sigma) in panels:
         data, labels = [], []
         for split in ("IID", "OOD"):
             tests = [sigma] if split == "IID" else [t for t in SIGMAS_TEST if t != sigma]
