@@ -1065,6 +1065,7 @@ class Replay:
         self.n = 0  # transitions written per stream (the streams advance in lockstep)
         self.tree = SumTree(n_envs * self.cap, self.device) if prioritized else None
         self.max_priority = 1.0
+        self._pending = {}  # (stream, slot) -> priority, not yet in the tree
 
     def nbytes(self):
         tree = 0 if self.tree is None else self.tree.tree.numel() * 8
@@ -1077,16 +1078,23 @@ class Replay:
                 "terminated": terminated, "morphology": morphology, "k": k}
         for key, value in rows.items():
             self.data[key][:, slot] = torch.as_tensor(np.asarray(value), device=self.device).to(self.data[key].dtype)
-        if self.tree is not None:
-            streams = torch.arange(self.n_envs, device=self.device) * self.cap
-            self.tree.set(streams + slot, self.max_priority)
+        if self.tree is not None:   # priorities go into the tree in one batch, before the next sample
             retired = self.n - self.cap + T          # its history is about to be overwritten
+            self._pending.update({(e, slot): self.max_priority for e in range(self.n_envs)})
             if retired >= 0:
-                self.tree.set(streams + retired % self.cap, 0.0)
+                self._pending.update({(e, retired % self.cap): 0.0 for e in range(self.n_envs)})
         self.n += 1
+
+    def _flush(self):
+        """Write the priorities of the slots added since the last sample (the last value per slot)."""
+        if self.tree is not None and self._pending:
+            slots = torch.tensor([e * self.cap + j for e, j in self._pending], device=self.device)
+            self.tree.set(slots, torch.tensor(list(self._pending.values()), dtype=torch.float64, device=self.device))
+            self._pending = {}
 
     def sample(self, batch_size):
         """(slots, batch, importance weights or None); uses torch's global RNG on the device."""
+        self._flush()
         lo = max(0, self.n - self.cap + T)
         if self.tree is None:
             j = torch.randint(lo, self.n, (batch_size,), device=self.device) % self.cap
@@ -1121,6 +1129,7 @@ class Replay:
         self.max_priority = max(self.max_priority, float(priority.max()))
 
     def state_dict(self):
+        self._flush()
         filled = min(self.n, self.cap)
         return {"n": self.n, "max_priority": self.max_priority,
                 "data": {k: v[:, :filled].cpu().clone() for k, v in self.data.items()},
@@ -1697,10 +1706,11 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
 
 
 def _process_pool(jobs):
-    """Fresh interpreters (spawn): torch's thread pools are not fork-safe."""
+    """Forked workers (instant start, as torch's DataLoader does): the parent has only run torch
+    single-threaded, so no thread pool is copied half-way."""
     import concurrent.futures
     import multiprocessing
-    return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"))
+    return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"))
 
 
 def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None):
@@ -2629,7 +2639,9 @@ def testsets(force):
         click.echo(f"wrote {path.relative_to(ROOT)}")
 
 
-DEFAULT_THREADS = 1  # torch threads of a trainer; the env workers take the other cores
+# Torch threads of one `train`: 2 beat 1 on this 2-core machine (bench, simple hopper UTD 1: 124 vs 108
+# env steps/s; the env workers mostly wait). Runs stay bit-identical for a fixed thread count.
+DEFAULT_THREADS = min(2, os.cpu_count() or 1)
 
 
 @cli.command("train")

@@ -467,6 +467,7 @@ def test_prioritised_sampling_follows_priorities():
         replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
                    np.zeros((1, 5)), np.array([i]))
     live = np.arange(300 - 200 + dmap.T, 300) % 200
+    replay.sample(1)   # new priorities reach the tree at the next sample
     assert torch.equal(replay.tree.leaves(torch.arange(200)) > 0, torch.isin(torch.arange(200), torch.as_tensor(live)))
     replay.update_priorities(torch.as_tensor(live[:2]), torch.tensor([9.0, 0.0]))
     torch.manual_seed(0)
@@ -868,3 +869,35 @@ def test_sigmoid_fit_recovers_known_parameters():
     true = (1500.0, 0.3, 1.2, 100.0)
     y = dmap.sigmoid(x, *true) + np.random.default_rng(0).normal(0, 5, x.size)
     np.testing.assert_allclose(dmap.fit_sigmoid(x, y), true, rtol=0.05)
+
+
+# --- Committed results --------------------------------------------------------------------------
+
+def committed_cells():
+    return sorted(p.parent for p in (dmap.ROOT / "artifacts").glob("*/*/sigma*/seed*/meta.json")
+                  if dmap.eval_path(dmap.ROOT / "artifacts", *_cell_key(p.parent), _cell_key(p.parent)[2]).exists())
+
+
+def _cell_key(d):
+    return d.parent.parent.parent.name, d.parent.parent.name, float(d.parent.name[5:]), int(d.name[4:])
+
+
+def test_committed_cells_re_evaluate_to_their_stored_returns():
+    cells = committed_cells()
+    if not cells:
+        pytest.skip("no trained cells are committed under artifacts/")
+    env_name, arch, sigma, seed = _cell_key(cells[0])
+    stored = json.loads(dmap.eval_path(dmap.ROOT / "artifacts", env_name, arch, sigma, seed, sigma).read_text())
+    actor, cfg = dmap.load_policy(cells[0])
+    assert cfg["profile"] == stored["profile"] and stored["policy_sha256"] == json.loads(
+        (cells[0] / "meta.json").read_text())["policy_sha256"]
+    bodies = dmap.load_testset(env_name, sigma)[0][:3]
+    returns, lengths = dmap.evaluate_bodies(actor, env_name, bodies, range(3))
+    assert np.round(returns, 6).tolist() == stored["returns"][:3] and lengths.tolist() == stored["lengths"][:3]
+
+
+def test_committed_artifacts_stay_small():
+    tracked = subprocess.run(["git", "-C", str(dmap.ROOT), "ls-files", "artifacts"], capture_output=True,
+                             text=True).stdout.split()
+    assert sum((dmap.ROOT / f).stat().st_size for f in tracked) < 20 * 2**20
+    assert not [f for f in tracked if f.endswith(("checkpoint.pt", ".lock", ".tmp"))]
