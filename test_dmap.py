@@ -495,7 +495,7 @@ def smoke_cfg(env_name="hopper", arch="simple", **kw):
 def test_every_arch_trains_and_writes_a_loadable_cell(tmp_path, env_name, arch):
     cfg = smoke_cfg(env_name, arch)
     d = dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
-    assert sorted(p.name for p in d.iterdir()) == ["config.json", "curve.csv", "meta.json", "policy.pt"]
+    assert sorted(p.name for p in d.iterdir()) == [".lock", "config.json", "curve.csv", "meta.json", "policy.pt"]
     actor, stored = dmap.load_policy(d)
     assert stored == cfg and json.loads((d / "config.json").read_text()) == cfg
     meta = json.loads((d / "meta.json").read_text())
