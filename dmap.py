@@ -1385,7 +1385,7 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
             log(f"{d}: already trained with this config, skipped (--force retrains)")
             return d
         if cfg["arch"] == "rma":
-            return train_rma(cfg, root, device, threads, force, progress, log)
+            return train_rma(cfg, root, device, threads, progress, log)
         return train_sac(cfg, d, status, device, threads, progress, log)
 
 
@@ -1492,7 +1492,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     return d
 
 
-def train_rma(cfg, root, device, threads, force, progress, log):
+def train_rma(cfg, root, device, threads, progress, log):
     """RMA phase 2 (SPEC §3): regress a TCN adapter onto the frozen Oracle's z(p), on histories
     the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first."""
     device = pick_device(device)
@@ -1594,9 +1594,9 @@ def load_policy(d):
 
 
 # =============================================================================================
-# 7. Evaluation and statistics
-# Owns the artifact layout, the eval files and mean +- SEM / paired t-test over them.
-# Uses sections 1-2 (test set checksums).
+# 7. Evaluation, statistics and the grid
+# Owns the zero-shot evaluator, the eval files, mean +- SEM / paired t-test, and the reproduce
+# grid (plan, executors). Uses sections 1-6.
 # =============================================================================================
 
 def cell_dir(root, env_name, arch, sigma, seed):
@@ -1889,9 +1889,9 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
 
 
 # =============================================================================================
-# 8. Tables and figures
-# Owns every table of the paper (rows, columns, captions) and its Markdown / LaTeX / CSV text.
-# Uses section 7 for the numbers; a cell without results is shown missing, never invented.
+# 8. Tables, figures and benchmarks
+# Owns every table and figure of the paper and the `bench` measurements. Uses sections 1-7;
+# a cell without results is shown missing, never invented.
 # =============================================================================================
 
 P_BOLD = 1e-3
@@ -2429,6 +2429,8 @@ FIGURE_FUNCS = {"curves": fig_curves, "intensity": fig_intensity, "normalised": 
                 "attention": fig_attention, "umap": fig_umap, "limb_sweep": fig_limb_sweep,
                 "adaptation": fig_adaptation, "bodies": fig_bodies}
 
+
+# --- Benchmarks (python dmap.py bench): ratios measured side by side in one run ---------------
 
 def bench_env(steps=3000, block=500, n_resets=20):
     """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
