@@ -1661,10 +1661,9 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
 
 
 def _eval_chunk(args):
-    """Worker: load the cell's policy and evaluate one chunk of test bodies (one thread)."""
-    policy_dir, env_name, bodies, indices, ablate = args
+    """Worker: evaluate one chunk of test bodies with the cell's actor (one thread)."""
+    actor, env_name, bodies, indices, ablate = args
     torch.set_num_threads(1)
-    actor, _ = load_policy(policy_dir)
     return evaluate_bodies(actor, env_name, bodies, indices, ablate)
 
 
@@ -1675,7 +1674,7 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
     dmap-ne reads the dmap cell's weights with every e_j zeroed; its files go to the dmap-ne cell.
     Already evaluated test sigmas are skipped (after their checksum is checked) unless force."""
     source = cell_dir(root, env_name, "dmap" if arch == "dmap-ne" else arch, sigma, seed)
-    check_policy_file(source)
+    actor, _ = load_policy(source)   # checked against meta.json once, shared by every chunk
     meta = json.loads((source / "meta.json").read_text())
     check_positive("jobs", jobs)
     written = []
@@ -1685,7 +1684,7 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
             continue
         bodies, sha = load_testset(env_name, test_sigma)
         bodies = bodies[:n_bodies]
-        chunks = [(source, env_name, bodies[i:i + EVAL_BATCH], range(i, min(i + EVAL_BATCH, len(bodies))),
+        chunks = [(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, min(i + EVAL_BATCH, len(bodies))),
                    arch == "dmap-ne") for i in range(0, len(bodies), EVAL_BATCH)]
         if jobs == 1 or len(chunks) == 1:
             results = [_eval_chunk(c) for c in chunks]
