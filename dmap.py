@@ -672,7 +672,7 @@ def mlp(sizes, out_act=None, layer=nn.Linear):
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
         layers.append(layer(a, b))
         if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
+            layers.append(nn.ReLU(inplace=True))  # same values, one tensor less per layer
     if out_act is not None:
         layers.append(out_act)
     return nn.Sequential(*layers)
@@ -706,7 +706,7 @@ class TemporalConv(nn.Module):
         super().__init__()
         layers = []
         for k, stride in CONV:
-            layers += [nn.Conv1d(c_in, CONV_FILTERS, k, stride), nn.ReLU()]
+            layers += [nn.Conv1d(c_in, CONV_FILTERS, k, stride), nn.ReLU(inplace=True)]
             c_in = CONV_FILTERS
         self.net = nn.Sequential(*layers, nn.Flatten())
         self.out_len = conv_out_len(T)
@@ -767,7 +767,7 @@ class TCNEncoder(nn.Module):
 
     def __init__(self, n_s, n_a):
         super().__init__()
-        self.step = mlp([n_s + n_a, 128, CONV_FILTERS], nn.ReLU())
+        self.step = mlp([n_s + n_a, 128, CONV_FILTERS], nn.ReLU(inplace=True))
         self.conv = TemporalConv(CONV_FILTERS)
         self.out = nn.Linear(CONV_FILTERS * self.conv.out_len, N_Z)
 
@@ -819,7 +819,7 @@ class DMAPActor(nn.Module):
         super().__init__()
         self.n_a = n_a
         self.conv = TemporalConv(1)
-        self.features = mlp([CONV_FILTERS * self.conv.out_len, 128, 32], nn.ReLU())
+        self.features = mlp([CONV_FILTERS * self.conv.out_len, 128, 32], nn.ReLU(inplace=True))
         self.key = nn.Linear(32, n_a)
         self.value = nn.Linear(32, N_V)
         self.controllers = group_mlp(n_a, [n_s + n_a + N_V, 32, 32, 2])
@@ -929,9 +929,9 @@ class SAC:
         self.log_alpha = torch.tensor(math.log(hp["initial_alpha"]), device=self.device, requires_grad=True)
         self.target_entropy = -float(env_dims(env_name)[1])
         trainable = [p for p in self.actor.parameters() if p.requires_grad]
-        self.actor_opt = torch.optim.Adam(trainable, lr=hp["lr"])
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=hp["lr"])
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=hp["lr"])
+        adam = functools.partial(torch.optim.Adam, lr=hp["lr"], fused=True)  # one kernel per step, not per tensor
+        self.actor_opt, self.critic_opt = adam(trainable), adam(self.critic.parameters())
+        self.alpha_opt = adam([self.log_alpha])
 
     def critic_loss(self, batch, weights=None):
         """Clipped double-Q TD loss; returns it and |TD| per sample (the new PER priorities)."""
