@@ -1994,7 +1994,9 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
     seeds = list(seeds)
     paper = paper_results() if compare_paper else {}
     budget = PROFILES[profile]
-    caption_tail = (f" Profile `{profile}` ({budget['env_steps']:,} env steps, UTD {budget['utd']}), "
+    updates = round((budget["env_steps"] - budget["learning_starts"]) * budget["utd"])
+    caption_tail = (f" Profile `{profile}` ({budget['env_steps']:,} env steps and {updates:,} gradient updates per cell, "
+                    f"UTD {budget['utd']}), "
                     f"{len(seeds)} seed(s) x {n_bodies} test bodies per cell; bold: paired t-test p < {P_BOLD:g}."
                     + (" In parentheses: the paper's value." if compare_paper else ""))
 

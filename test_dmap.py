@@ -673,7 +673,7 @@ def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
 
 
 EXPECTED_TCN_DMAP = """**tab:tcn_dmap_iid**: IID performance of TCN and DMAP, mean episode reward ± SEM. Profile `smoke` \
-(600 env steps, UTD 0.25), 2 seed(s) x 100 test bodies per cell; bold: paired t-test p < 0.001.
+(600 env steps and 75 gradient updates per cell, UTD 0.25), 2 seed(s) x 100 test bodies per cell; bold: paired t-test p < 0.001.
 
 | σ | Hopper TCN | Hopper DMAP |
 |---|---|---|
