@@ -1011,35 +1011,52 @@ NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not cha
 
 
 class SumTree:
-    """Priorities in a binary sum tree (float64, on the replay's device); batched O(log n) ops."""
+    """Priorities in a 64-ary sum tree (float64, on the replay's device); batched O(log n) ops.
+
+    Wide nodes keep the tree 3-4 levels deep for a million slots, so one batched find or set is
+    a few dozen tensor ops rather than the ~130 of a binary tree (the ops, not the flops, cost).
+    """
+    K = 64
 
     def __init__(self, n, device):
-        self.depth = max(1, (n - 1).bit_length())
-        self.size = 1 << self.depth
-        self.tree = torch.zeros(2 * self.size, dtype=torch.float64, device=device)
+        sizes = [-(-n // self.K) * self.K]                   # each level padded to whole nodes
+        while sizes[-1] > self.K:
+            sizes.append(-(-sizes[-1] // self.K ** 2) * self.K)
+        self.n = n
+        self.tree = torch.zeros(sum(sizes), dtype=torch.float64, device=device)
+        self.levels = list(torch.split(self.tree, sizes))   # leaves first; views into one tensor
 
     def total(self):
-        return self.tree[1]
+        return self.levels[-1].cumsum(0)[-1]
 
     def leaves(self, idx):
-        return self.tree[idx + self.size]
+        return self.levels[0][idx]
 
     def set(self, idx, value):
-        i = idx + self.size
-        self.tree[i] = value
-        for _ in range(self.depth):
-            i = i // 2
-            self.tree[i] = self.tree[2 * i] + self.tree[2 * i + 1]
+        self.levels[0][idx] = value
+        for below, level in zip(self.levels[:-1], self.levels[1:]):
+            idx = idx // self.K
+            level[idx] = below.view(-1, self.K)[idx].cumsum(1)[:, -1]
 
     def find(self, u):
         """The leaf where the running sum of priorities passes u, never a zero-priority leaf."""
-        i = torch.ones_like(u, dtype=torch.long)
-        for _ in range(self.depth):
-            left = self.tree[2 * i]
-            right = (u >= left) & (self.tree[2 * i + 1] > 0)
-            u = torch.where(right, u - left, u)
-            i = 2 * i + right
-        return i - self.size
+        i = torch.zeros_like(u, dtype=torch.long)
+        for level in reversed(self.levels):
+            c = F.pad(level.view(-1, self.K)[i].cumsum(1), (1, 0))         # (B, K + 1), c[:, 0] = 0
+            u = torch.minimum(u, torch.nextafter(c[:, -1], c[:, 0]))       # below the node's sum, whatever the rounding
+            pick = torch.searchsorted(c, u[:, None], right=True) - 1       # c[pick] <= u < c[pick + 1]
+            u = u - c.gather(1, pick)[:, 0]
+            i = i * self.K + pick[:, 0]
+        return i
+
+    def state_dict(self):
+        return self.levels[0][:self.n].cpu().clone()
+
+    def load_state_dict(self, leaves):
+        if leaves.shape != (self.n,):
+            raise DmapError(f"the checkpoint's priority tree has shape {tuple(leaves.shape)}, not ({self.n},): "
+                            f"it comes from an older replay layout; rerun with --force to retrain")
+        self.set(torch.arange(self.n, device=self.tree.device), leaves.to(self.tree.device))
 
 
 class Replay:
@@ -1133,14 +1150,14 @@ class Replay:
         filled = min(self.n, self.cap)
         return {"n": self.n, "max_priority": self.max_priority,
                 "data": {k: v[:, :filled].cpu().clone() for k, v in self.data.items()},
-                "tree": None if self.tree is None else self.tree.tree.cpu().clone()}
+                "tree": None if self.tree is None else self.tree.state_dict()}
 
     def load_state_dict(self, state):
         self.n, self.max_priority = state["n"], state["max_priority"]
         for key, value in state["data"].items():
             self.data[key][:, :value.shape[1]] = value.to(self.device)
         if self.tree is not None:
-            self.tree.tree.copy_(state["tree"].to(self.device))
+            self.tree.load_state_dict(state["tree"])
 
 
 # --- Env workers ------------------------------------------------------------------------------
@@ -2547,6 +2564,12 @@ def bench_train(steps=3000, learning_starts=1000):
         rate = steps / (time.perf_counter() - t0)
         lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; ours/SB3 = "
                      f"{ours['simple', utd] / rate:.2f}x" + (" (target >= 2x)" if utd == 1.0 else ""))
+    # At UTD 1 the update is most of a step, so its ratio bounds the whole run's ratio.
+    sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
+    sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
+    ours_rate = _timed(lambda: sac.update(batch))
+    lines.append(f"update alone, hopper simple: ours SAC.update {ours_rate:.0f}/s (ready batch), SB3 train() "
+                 f"{sb3_rate:.0f}/s (with its uniform sampling) -> {ours_rate / sb3_rate:.2f}x")
     return lines
 
 

@@ -479,6 +479,24 @@ def test_prioritised_sampling_follows_priorities():
     assert abs(share - p[0] / total) < 0.01 and w.max() == 1.0 and w.min() > 0
 
 
+@pytest.mark.parametrize("n", [1, 64, 65, 4097, 300_000])
+def test_sum_tree_find_is_the_cumsum_search(n):
+    """The 64-ary tree picks what a search of the flat cumulative sum picks, and a draw at the
+    very top of the total (a rounding edge) still lands on the last nonzero leaf."""
+    g = torch.Generator().manual_seed(n)
+    p = torch.rand(n, dtype=torch.float64, generator=g) * (torch.rand(n, generator=g) > 0.3)
+    p[0] = 0.5
+    tree = dmap.SumTree(n, "cpu")
+    tree.set(torch.arange(n), p)
+    assert torch.isclose(tree.total(), p.sum())
+    u = torch.rand(5000, dtype=torch.float64, generator=g) * tree.total()
+    assert torch.equal(tree.find(u), torch.searchsorted(p.cumsum(0), u, right=True))
+    assert tree.find(tree.total()[None]).item() == p.nonzero()[-1].item()
+    restored = dmap.SumTree(n, "cpu")
+    restored.load_state_dict(tree.state_dict())
+    assert torch.equal(restored.tree, tree.tree)
+
+
 def test_replay_stores_each_transition_once():
     replay = dmap.Replay("ant", 2, 20_000, prioritized=False)
     n_s, n_a, n_p = dmap.env_dims("ant")
