@@ -2539,15 +2539,17 @@ def bench_train(steps=3000, learning_starts=1000):
     """Whole training runs on hopper: env steps/s of ours (simple, dmap) and of SB3's SAC."""
     lines, ours = [], {}
     with tempfile.TemporaryDirectory() as tmp:
-        for arch in ("simple", "dmap"):
-            for utd in (1.0, 0.1):
-                cfg = train_config("hopper", arch, 0.1, 0, "quick", env_steps=steps, learning_starts=learning_starts,
-                                   utd=utd, log_every=steps, checkpoint_every=10 * steps)
-                d = train(cfg, Path(tmp) / f"{arch}{utd}", device="cpu", threads=1, progress=False,
-                          log=lambda *_: None)
-                ours[arch, utd] = steps / json.loads((d / "meta.json").read_text())["wall_s"]
-                lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {ours[arch, utd]:6.0f} env steps/s "
-                             f"({steps} steps, {cfg['num_envs']} env workers, updates from step {learning_starts})")
+        # hopper samples by priority (the paper's setting); SB3 samples uniformly, hence the extra run
+        for arch, utd, prioritized in (("simple", 1.0, True), ("simple", 0.1, True), ("simple", 1.0, False),
+                                       ("dmap", 1.0, True), ("dmap", 0.1, True)):
+            cfg = train_config("hopper", arch, 0.1, 0, "quick", env_steps=steps, learning_starts=learning_starts,
+                               utd=utd, prioritized=prioritized, log_every=steps, checkpoint_every=10 * steps)
+            d = train(cfg, Path(tmp) / f"{arch}{utd}{prioritized}", device="cpu", threads=1, progress=False,
+                      log=lambda *_: None)
+            ours[arch, utd, prioritized] = steps / json.loads((d / "meta.json").read_text())["wall_s"]
+            lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {ours[arch, utd, prioritized]:6.0f} env steps/s "
+                         f"({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
+                         f"{cfg['num_envs']} env workers, updates from step {learning_starts})")
     try:
         from stable_baselines3 import SAC as SB3SAC
     except ImportError:
@@ -2562,8 +2564,10 @@ def bench_train(steps=3000, learning_starts=1000):
         with _quiet_stdout():
             model.learn(total_timesteps=steps)
         rate = steps / (time.perf_counter() - t0)
-        lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; ours/SB3 = "
-                     f"{ours['simple', utd] / rate:.2f}x" + (" (target >= 2x)" if utd == 1.0 else ""))
+        versus = f"ours/SB3 = {ours['simple', utd, True] / rate:.2f}x"
+        if utd == 1.0:
+            versus += f" (target >= 2x), with uniform replay like SB3's {ours['simple', utd, False] / rate:.2f}x"
+        lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
     # At UTD 1 the update is most of a step, so its ratio bounds the whole run's ratio.
     sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
     sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
