@@ -2568,7 +2568,7 @@ def bench_train(steps=3000, learning_starts=1000):
         if utd == 1.0:
             versus += f" (target >= 2x), with uniform replay like SB3's {ours['simple', utd, False] / rate:.2f}x"
         lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
-    # At UTD 1 the update is most of a step, so its ratio bounds the whole run's ratio.
+    # At UTD 1 the update is most of a step, so its ratio roughly bounds the whole run's ratio.
     sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
     sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
     ours_rate = _timed(lambda: sac.update(batch))
