@@ -659,6 +659,27 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 from torch.nn import functional as F  # noqa: E402
 
+
+def keep_freed_memory():
+    """Make glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
+
+    An update allocates MB-sized temporaries (TCN's per-step MLP over B x T rows, DMAP's conv
+    over C x B rows). With glibc's defaults many of them are mmapped and unmapped each time,
+    so every fresh page faults: ~10 M minor faults in 2000 hopper DMAP updates, ~15 % of a
+    training run (bench --what update prints the ratio). 32 MiB is glibc's largest threshold.
+    DMAP_MALLOC_DEFAULTS=1 keeps glibc's defaults (the bench's baseline).
+    """
+    import ctypes
+    import platform
+    if platform.libc_ver()[0] != "glibc" or os.environ.get("DMAP_MALLOC_DEFAULTS") == "1":
+        return False
+    libc = ctypes.CDLL(None)
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
+
+
+MALLOC_TUNED = keep_freed_memory()
+
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 N_Z = 4          # morphology encoding size (Oracle, TCN, RMA)
 N_V = 4          # DMAP value encoding size
@@ -2515,7 +2536,27 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
             lines.append(f"update {env_name:7s} {arch:7s} {rate:7.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
                          f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%)")
     lines.append(bench_joint_controllers())
-    return lines
+    return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
+
+
+def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
+    """(updates/s, page faults per update) of n SAC updates in a new process."""
+    code = ("import json, resource, time, torch, dmap; torch.set_num_threads(1); "
+            f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}); s.update(b); "
+            "f, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter(); "
+            f"[s.update(b) for _ in range({n})]; "
+            f"print(json.dumps([{n} / (time.perf_counter() - t), "
+            f"(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f) / {n}]))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                         env={**os.environ, "DMAP_MALLOC_DEFAULTS": "1" if malloc_defaults else "0"}).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+def bench_allocator(env_name, arch):
+    """The same update in two fresh processes: glibc's malloc defaults vs keep_freed_memory()."""
+    (r0, f0), (r1, f1) = (update_in_fresh_process(env_name, arch, d) for d in (True, False))
+    return (f"allocator {env_name} {arch}: glibc defaults {r0:.1f} updates/s ({f0:.0f} page faults per update), "
+            f"freed memory kept {r1:.1f} updates/s ({f1:.0f}) -> {r1 / r0:.2f}x")
 
 
 def bench_joint_controllers(env_name="ant", batch_size=256):

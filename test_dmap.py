@@ -427,6 +427,22 @@ def test_sac_update_moves_target_by_tau():
     assert sac.log_alpha.exp() < 1.0  # alpha moved (entropy above target at the start)
 
 
+@pytest.mark.skipif(not dmap.MALLOC_TUNED, reason="glibc only")
+def test_freed_memory_is_reused_instead_of_page_faulting():
+    # An update's MB-sized temporaries are freed together at its end. Whether glibc's defaults
+    # then give the pages back depends on the heap's layout (bench --what update shows the
+    # cost); kept memory must be reused once the heap has grown to the burst's size.
+    import resource
+
+    def bursts():
+        for _ in range(5):
+            [torch.ones(1 << 20) for _ in range(16)]  # 16 x 4 MiB, freed together
+    bursts()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    bursts()  # 81920 pages touched
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before < 1024
+
+
 # ---------------------------------------------------------------------------------------------
 # 6. Replay and training
 # ---------------------------------------------------------------------------------------------
