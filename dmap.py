@@ -71,7 +71,8 @@ class DmapError(ValueError):
 
 @contextlib.contextmanager
 def _quiet_stdout():
-    """PyBullet's C code prints a banner on import and `argv[0]=` on connect: keep them off."""
+    """Keep C code's prints off the terminal: PyBullet's banner on import and `argv[0]=` on
+    connect, the profiler's start/stop lines."""
     sys.stdout.flush()
     sys.stderr.flush()
     saved = os.dup(1), os.dup(2)
@@ -2533,8 +2534,11 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
                 sac.update(batch)
             flops = counter.get_total_flops()
             rate = _timed(lambda: sac.update(batch))
+            kernel_s, profiled_s = kernel_seconds(lambda: sac.update(batch))
             lines.append(f"update {env_name:7s} {arch:7s} {rate:7.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
-                         f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%)")
+                         f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%); "
+                         f"{kernel_s / profiled_s:4.0%} of the time in matmul/conv kernels, which run at "
+                         f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
     lines.append(bench_joint_controllers())
     return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
 
@@ -2557,6 +2561,25 @@ def bench_allocator(env_name, arch):
     (r0, f0), (r1, f1) = (update_in_fresh_process(env_name, arch, d) for d in (True, False))
     return (f"allocator {env_name} {arch}: glibc defaults {r0:.1f} updates/s ({f0:.0f} page faults per update), "
             f"freed memory kept {r1:.1f} updates/s ({f1:.0f}) -> {r1 / r0:.2f}x")
+
+
+FLOP_KERNELS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::mkldnn_convolution",
+                "aten::convolution_backward")
+
+
+def kernel_seconds(fn, n=5):
+    """Seconds per call of fn spent inside the kernels that do its FLOPs (matmuls, convs), and
+    the seconds per call of the same (profiled) calls.
+
+    FLOPs / these seconds is the rate the update would reach with no other op at all: the
+    ceiling that removing overhead can approach, set by the kernels themselves."""
+    fn()
+    with _quiet_stdout(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        wall_s = (time.perf_counter() - t0) / n
+    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in FLOP_KERNELS) / n / 1e6, wall_s
 
 
 def bench_joint_controllers(env_name="ant", batch_size=256):
