@@ -660,27 +660,6 @@ import torch  # noqa: E402
 from torch import nn  # noqa: E402
 from torch.nn import functional as F  # noqa: E402
 
-
-def keep_freed_memory():
-    """Make glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
-
-    An update allocates MB-sized temporaries (TCN's per-step MLP over B x T rows, DMAP's conv
-    over C x B rows). With glibc's defaults many of them are mmapped and unmapped each time,
-    so every fresh page faults: ~10 M minor faults in 2000 hopper DMAP updates, ~15 % of a
-    training run (bench --what update prints the ratio). 32 MiB is glibc's largest threshold.
-    DMAP_MALLOC_DEFAULTS=1 keeps glibc's defaults (the bench's baseline).
-    """
-    import ctypes
-    import platform
-    if platform.libc_ver()[0] != "glibc" or os.environ.get("DMAP_MALLOC_DEFAULTS") == "1":
-        return False
-    libc = ctypes.CDLL(None)
-    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
-
-
-MALLOC_TUNED = keep_freed_memory()
-
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 N_Z = 4          # morphology encoding size (Oracle, TCN, RMA)
 N_V = 4          # DMAP value encoding size
@@ -920,11 +899,34 @@ def n_params(module, trainable_only=False):
 
 # =============================================================================================
 # 5. Soft Actor-Critic
-# Owns the SAC losses and one gradient update (SPEC §4 hyperparameters). Uses section 4.
+# Owns the SAC losses, one gradient update (SPEC §4 hyperparameters) and the malloc setting its
+# temporaries want. Uses section 4.
 # A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
 # =============================================================================================
 
 SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0}
+
+
+def keep_freed_memory():
+    """Make glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
+
+    An update allocates MB-sized temporaries (TCN's per-step MLP over B x T rows, DMAP's conv
+    over C x B rows). With glibc's defaults, depending on the heap's layout, many of them go back
+    to the kernel (unmapped, or trimmed off the heap) and every page faults in again next time:
+    7-10 M minor faults in 2000 hopper DMAP updates, ~15 % of a training run (bench --what
+    update prints the ratio). 32 MiB is glibc's largest mmap threshold.
+    DMAP_MALLOC_DEFAULTS=1 keeps glibc's defaults (the bench's baseline).
+    """
+    import ctypes
+    import platform
+    if platform.libc_ver()[0] != "glibc" or os.environ.get("DMAP_MALLOC_DEFAULTS") == "1":
+        return False
+    libc = ctypes.CDLL(None)
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
+
+
+MALLOC_TUNED = keep_freed_memory()
 
 
 def squashed_sample(mean, log_std):
