@@ -1377,9 +1377,8 @@ def _set_rng_state(rng, state):
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def run_meta(cfg, extra):
-    """Versions, commit, host and budget of a run (meta.json)."""
-    import platform
+def code_version():
+    """The git commit of dmap.py, and whether dmap.py differs from it, when a run (re)starts."""
     try:
         commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
                                 text=True, timeout=10).stdout.strip() or None
@@ -1387,7 +1386,16 @@ def run_meta(cfg, extra):
                                     capture_output=True, text=True, timeout=10).stdout.strip())
     except (OSError, subprocess.SubprocessError):
         commit, dirty = None, None
-    return {"profile": cfg["profile"], "git_commit": commit, "dmap_py_modified": dirty,
+    return {"git_commit": commit, "dmap_py_modified": dirty}
+
+
+def run_meta(cfg, code, extra):
+    """Versions, commit, host and budget of a run (meta.json). code: code_version() at the start
+    of each segment of the run, with its env step; a resumed run lists the later ones."""
+    import platform
+    first, *resumes = code
+    return {"profile": cfg["profile"], "git_commit": first["git_commit"],
+            "dmap_py_modified": first["dmap_py_modified"], **({"resumes": resumes} if resumes else {}),
             "host": platform.node(), "cpu": platform.processor() or platform.machine(),
             "versions": {"python": platform.python_version(), "torch": torch.__version__,
                          "numpy": np.__version__, "gymnasium": gym.__version__,
@@ -1447,6 +1455,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
         _set_rng_state(rng, ckpt["rng"])
         run = ckpt["run"]
         log(f"{d}: resuming at env step {run['step']} ({run['updates']} updates)")
+    # the code that runs from here: meta.json names the commit the run started at, and resumes
+    run.setdefault("code", []).append({"env_step": run["step"], **code_version()})
     raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated",
                                                       "morphology")) * 4 + 4
     log(f"replay: {replay.cap * replay.n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
@@ -1554,7 +1564,7 @@ def train_rma(cfg, root, device, threads, progress, log):
     data = Replay(cfg["env"], cfg["num_envs"], cfg["num_envs"] * (steps + 2 * T + 1), False, device)
     rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], 0),
                       max_episode_steps=cfg["rma_max_steps"])
-    run = {"step": 0, "updates": 0, "wall_s": 0.0, "curve": []}
+    run = {"step": 0, "updates": 0, "wall_s": 0.0, "curve": [], "code": [{"env_step": 0, **code_version()}]}
     t0 = time.perf_counter()
     try:
         for round_ in range(cfg["rma_rounds"]):
@@ -1603,8 +1613,9 @@ def finish_cell(d, cfg, actor, run, device, threads, **extra):
     sha = save_torch_atomic(d / "policy.pt", {"config": cfg, "actor": actor.state_dict()})
     write_atomic(d / "config.json", json.dumps(cfg, indent=2, sort_keys=True) + "\n")
     write_atomic(d / "curve.csv", curve_csv(run["curve"]))
-    meta = run_meta(cfg, {"env_steps": run["step"], "updates": run["updates"], "wall_s": round(run["wall_s"], 1),
-                          "device": device, "threads": threads, "policy_sha256": sha, **extra})
+    meta = run_meta(cfg, run["code"], {"env_steps": run["step"], "updates": run["updates"],
+                                       "wall_s": round(run["wall_s"], 1), "device": device, "threads": threads,
+                                       "policy_sha256": sha, **extra})
     write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
 
 

@@ -579,6 +579,8 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
         restored["sac"] = copy.deepcopy(dmap._sac_state(sac))
     monkeypatch.setattr(dmap.Replay, "load_state_dict", spy_replay)
     monkeypatch.setattr(dmap, "_load_sac_state", spy_sac)
+    started_at = dmap.code_version()   # what the killed run saw; the rerun "runs newer code"
+    monkeypatch.setattr(dmap, "code_version", lambda: {"git_commit": "newer", "dmap_py_modified": True})
     lines = []
     cfg = smoke_cfg(env_steps=4000, learning_starts=100)
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
@@ -590,6 +592,9 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     rows = [int(r.split(",")[0]) for r in (d / "curve.csv").read_text().splitlines()[1:]]
     assert rows == list(range(100, 4001, 100))   # nothing lost, nothing twice
     assert not (d / "checkpoint.pt").exists() and (d / "meta.json").exists()
+    meta = json.loads((d / "meta.json").read_text())
+    assert (meta["git_commit"], meta["dmap_py_modified"]) == (started_at["git_commit"], started_at["dmap_py_modified"])
+    assert meta["resumes"] == [{"env_step": step, "git_commit": "newer", "dmap_py_modified": True}]
 
 
 def test_finished_cell_is_skipped_and_a_changed_config_refused(tmp_path):
