@@ -1364,7 +1364,8 @@ def _load_sac_state(sac, state):
 
 
 def _rng_state(rng):
-    state = {"torch": torch.get_rng_state(), "numpy": rng.bit_generator.state}
+    """torch's generators and, unless rng is None, the numpy generator rng."""
+    state = {"torch": torch.get_rng_state()} | ({"numpy": rng.bit_generator.state} if rng is not None else {})
     if torch.cuda.is_available():
         state["cuda"] = torch.cuda.get_rng_state_all()
     return state
@@ -1372,7 +1373,8 @@ def _rng_state(rng):
 
 def _set_rng_state(rng, state):
     torch.set_rng_state(state["torch"])
-    rng.bit_generator.state = state["numpy"]
+    if rng is not None:
+        rng.bit_generator.state = state["numpy"]
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
 
@@ -1434,7 +1436,7 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
             log(f"{d}: already trained with this config, skipped (--force retrains)")
             return d
         if cfg["arch"] == "rma":
-            return train_rma(cfg, root, device, threads, progress, log)
+            return train_rma(cfg, root, d, status, device, threads, progress, log)
         return train_sac(cfg, d, status, device, threads, progress, log)
 
 
@@ -1543,13 +1545,13 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     return d
 
 
-def train_rma(cfg, root, device, threads, progress, log):
+def train_rma(cfg, root, d, status, device, threads, progress, log):
     """RMA phase 2 (SPEC §3): regress a TCN adapter onto the frozen Oracle's z(p), on histories
-    the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first."""
+    the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first.
+    Resumable like train_sac: a checkpoint after every round and on SIGINT/SIGTERM."""
     device = pick_device(device)
     torch.set_num_threads(check_positive("threads", threads))
     torch.manual_seed(cfg["seed"])
-    d = cell_dir(root, cfg["env"], "rma", cfg["sigma"], cfg["seed"])
     oracle_cfg = {k: v for k, v in cfg.items() if not k.startswith("rma_")} | {"arch": "oracle"}
     oracle_dir = cell_dir(root, cfg["env"], "oracle", cfg["sigma"], cfg["seed"])
     if cell_status(oracle_dir, oracle_cfg) != "done":
@@ -1562,41 +1564,76 @@ def train_rma(cfg, root, device, threads, progress, log):
     opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg["rma_lr"])
     steps = cfg["rma_rounds"] * cfg["rma_episodes"] * cfg["rma_max_steps"]
     data = Replay(cfg["env"], cfg["num_envs"], cfg["num_envs"] * (steps + 2 * T + 1), False, device)
-    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], 0),
+    run = {"step": 0, "updates": 0, "wall_s": 0.0, "curve": [], "round": 0, "returns": []}
+    ckpt_path = d / "checkpoint.pt"
+    if status == "resume":
+        ckpt = _torch_load(ckpt_path)
+        actor.adapter.load_state_dict(ckpt["adapter"])
+        opt.load_state_dict(ckpt["opt"])
+        data.load_state_dict(ckpt["data"])
+        _set_rng_state(None, ckpt["rng"])
+        run = ckpt["run"]
+        log(f"{d}: resuming RMA phase 2 at round {run['round'] + 1} ({len(run['returns'])} episodes in)")
+    run.setdefault("code", []).append({"env_step": run["step"], **code_version()})
+    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], run["step"]),
                       max_episode_steps=cfg["rma_max_steps"])
-    run = {"step": 0, "updates": 0, "wall_s": 0.0, "curve": [], "code": [{"env_step": 0, **code_version()}]}
-    t0 = time.perf_counter()
+    clock = [time.perf_counter()]
+
+    def learner_state():
+        return {"adapter": actor.adapter.state_dict(), "opt": opt.state_dict(), "rng": _rng_state(None)}
+
+    def save_checkpoint(state):
+        now = time.perf_counter()
+        run["wall_s"] += now - clock[0]
+        clock[0] = now
+        save_torch_atomic(ckpt_path, {"config": cfg, "run": run, "data": data.state_dict(), **state})
+
+    def stopped(signum):
+        return Interrupted(f"{d}: stopped by signal {signum} in RMA round {run['round'] + 1}; checkpoint "
+                           f"written, rerun the same command to resume")
     try:
-        for round_ in range(cfg["rma_rounds"]):
-            returns = []
-            while len(returns) < cfg["rma_episodes"]:            # the student acts: its own histories
-                with torch.no_grad():
-                    mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
-                    action = squashed_sample(mean, log_std)[0].cpu().numpy()
-                returns += rollout.step(action, data)
-                run["step"] += cfg["num_envs"]
-            loss = _fit_adapter(actor, opt, data, cfg)
-            run["updates"] += cfg["rma_epochs"] * math.ceil(data.n * data.n_envs / cfg["rma_batch_size"])
-            run["curve"].append({"round": round_, "env_step": run["step"], "samples": data.n * data.n_envs,
-                                 "student_return": float(np.mean(returns)), "regression_loss": loss})
-            if progress:
-                log(f"{d}: round {round_ + 1}/{cfg['rma_rounds']}, {data.n * data.n_envs} samples, "
-                    f"student return {np.mean(returns):.0f}, regression loss {loss:.4g}")
+        with _stop_signals() as stop:
+            while run["round"] < cfg["rma_rounds"]:
+                while len(run["returns"]) < cfg["rma_episodes"]:    # the student acts: its own histories
+                    with torch.no_grad():
+                        mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
+                        action = squashed_sample(mean, log_std)[0].cpu().numpy()
+                    run["returns"] += rollout.step(action, data)
+                    run["step"] += cfg["num_envs"]
+                    if stop["signal"] is not None:
+                        save_checkpoint(learner_state())
+                        raise stopped(stop["signal"])
+                before_fit = copy.deepcopy(learner_state())    # a stopped fit restarts from here
+                loss = _fit_adapter(actor, opt, data, cfg, stop)
+                if loss is None:
+                    save_checkpoint(before_fit)
+                    raise stopped(stop["signal"])
+                run["updates"] += cfg["rma_epochs"] * math.ceil(data.n * data.n_envs / cfg["rma_batch_size"])
+                run["curve"].append({"round": run["round"], "env_step": run["step"], "samples": data.n * data.n_envs,
+                                     "student_return": float(np.mean(run["returns"])), "regression_loss": loss})
+                if progress:
+                    log(f"{d}: round {run['round'] + 1}/{cfg['rma_rounds']}, {data.n * data.n_envs} samples, "
+                        f"student return {np.mean(run['returns']):.0f}, regression loss {loss:.4g}")
+                run["round"], run["returns"] = run["round"] + 1, []
+                save_checkpoint(learner_state())
     finally:
         rollout.close()
-    run["wall_s"] = time.perf_counter() - t0
     finish_cell(d, cfg, actor.cpu(), run, device, threads, oracle_policy_sha256=json.loads(
         (oracle_dir / "meta.json").read_text())["policy_sha256"])
+    ckpt_path.unlink(missing_ok=True)
     return d
 
 
-def _fit_adapter(actor, opt, data, cfg):
-    """rma_epochs passes over every stored step, MSE of adapter(H) onto z(p); the last epoch's mean."""
+def _fit_adapter(actor, opt, data, cfg, stop):
+    """rma_epochs passes over every stored step, MSE of adapter(H) onto z(p); the last epoch's
+    mean, or None when a signal arrived (the caller restores the state from before the fit)."""
     slots = (torch.arange(data.n_envs, device=data.device)[:, None] * data.cap
              + torch.arange(data.n, device=data.device)).reshape(-1)
     for _ in range(cfg["rma_epochs"]):
         total = 0.0
         for batch_slots in slots[torch.randperm(len(slots), device=data.device)].split(cfg["rma_batch_size"]):
+            if stop["signal"] is not None:
+                return None
             obs = data.gather(batch_slots)["obs"]
             with torch.no_grad():
                 target = actor.oracle.encoder(obs["morphology"])

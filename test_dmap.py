@@ -597,6 +597,32 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     assert meta["resumes"] == [{"env_step": step, "git_commit": "newer", "dmap_py_modified": True}]
 
 
+def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
+    dmap.train(smoke_cfg(arch="oracle"), tmp_path, progress=False, log=lambda *_: None)
+    cfg = smoke_cfg(arch="rma", rma_rounds=8)
+    code = (f"import sys, dmap\ncfg = dmap.train_config('hopper', 'rma', 0.1, 0, 'smoke', rma_rounds=8)\n"
+            f"try:\n    dmap.train(cfg, {str(tmp_path)!r}, progress=False, log=print)\n"
+            f"except dmap.Interrupted:\n    sys.exit(130)")
+    d = tmp_path / "hopper" / "rma" / "sigma0.1" / "seed0"
+    proc = subprocess.Popen([sys.executable, "-c", code], cwd=os.path.dirname(dmap.__file__),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (d / "checkpoint.pt").exists() and time.time() < deadline:   # round 1 is done
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    run = torch.load(d / "checkpoint.pt", weights_only=True)["run"]
+    assert 1 <= run["round"] < 8 and not (d / "meta.json").exists()
+    lines = []
+    dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert f"resuming RMA phase 2 at round {run['round'] + 1}" in lines[0]
+    rounds = [int(r.split(",")[0]) for r in (d / "curve.csv").read_text().splitlines()[1:]]
+    assert rounds == list(range(8))   # nothing lost, nothing twice
+    meta = json.loads((d / "meta.json").read_text())
+    assert [r["env_step"] for r in meta["resumes"]] == [run["step"]] and not (d / "checkpoint.pt").exists()
+
+
 def test_finished_cell_is_skipped_and_a_changed_config_refused(tmp_path):
     cfg = smoke_cfg()
     d = dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
