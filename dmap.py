@@ -1766,7 +1766,7 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
     actor, _ = load_policy(source)   # checked against meta.json once, shared by every chunk
     meta = json.loads((source / "meta.json").read_text())
     check_positive("jobs", jobs)
-    written = []
+    written, code = [], code_version()
     for test_sigma in test_sigmas:
         path = eval_path(root, env_name, arch, sigma, seed, test_sigma)
         if path.exists() and not force and len(load_eval(path, env_name, test_sigma)[0]) == n_bodies:
@@ -1785,7 +1785,7 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
         write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": sigma, "seed": seed,
                                        "test_sigma": test_sigma, "testset_sha256": sha,
                                        "profile": meta["profile"], "policy_sha256": meta["policy_sha256"],
-                                       "deterministic": True,
+                                       "deterministic": True, "evaluated_at": code,
                                        "returns": returns.round(6).tolist(),
                                        "lengths": lengths.tolist()}) + "\n")
         log(f"{path}: mean return {returns.mean():.1f} over {len(returns)} bodies")

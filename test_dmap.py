@@ -723,6 +723,7 @@ def test_dmap_ne_uses_the_dmap_weights_and_differs(trained_cells):
              for a in ("dmap", "dmap-ne")}
     assert files["dmap"]["policy_sha256"] == files["dmap-ne"]["policy_sha256"]
     assert files["dmap"]["returns"] != files["dmap-ne"]["returns"]
+    assert files["dmap-ne"]["evaluated_at"] == dmap.code_version()   # the code that evaluated it
 
 
 def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
