@@ -62,6 +62,12 @@ class DmapError(ValueError):
     """Bad input or a corrupt file: the CLI prints the message as one line and exits 2."""
 
 
+def check_choice(name, value, allowed):
+    if value not in allowed:
+        raise DmapError(f"unknown {name} {value!r}: choose from {', '.join(map(str, allowed))}")
+    return value
+
+
 # =============================================================================================
 # 2. Morphology and environments
 # Owns the perturbation groups, the perturbed MJCF, the gymnasium envs and the test sets.
@@ -461,12 +467,20 @@ class MorphEnv:
         self._p.removeState(self.stateId)
         self.stateId = -1
         self.morphology = p
+        self._x0, self._steps = float(self.robot.body_real_xyz[0]), 0
         return obs, {"morphology": p.copy()}
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
-        info["morphology"] = self.morphology.copy()
+        self._steps += 1
+        info.update(morphology=self.morphology.copy(), **self.gait())
         return obs, reward, terminated, truncated, info
+
+    def gait(self):
+        """The torso's forward distance (m) since reset and its mean speed (m/s): the reward is ~1
+        per step for staying up plus this speed, so a return of ~900 can be a body that stands."""
+        distance = float(self.robot.body_real_xyz[0]) - self._x0
+        return {"distance": distance, "speed": distance / (self._steps * self.scene.dt)}
 
     def set_morphology(self, p):
         """Switch to body p mid-episode: joint states and the base pose carry over."""
@@ -663,6 +677,7 @@ from torch.nn import functional as F  # noqa: E402
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 N_Z = 4          # morphology encoding size (Oracle, TCN, RMA)
 N_V = 4          # DMAP value encoding size
+ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
 CONV = ((5, 4), (3, 1), (3, 1))  # (kernel, stride) per TCN layer: 30 -> 7 -> 5 -> 3
 CONV_FILTERS = 32
 
@@ -813,12 +828,15 @@ class DMAPActor(nn.Module):
     of K~, so joint j's attention sums to 1; e_j = K[:, j]^T V. Joint controller j, MLP[32, 32]
     on (s_t, a_{t-1}, e_j), gives (mean_j, log-std_j); the N_A controllers are one bmm.
     `ablate=True` is DMAP-ne: every e_j set to zero (test-time ablation, same weights).
+    attention="released" is the authors' code instead of the formula: it reshapes K~ (B, C, N_A)
+    and V (B, C, N_V) to (B, N_A, C) and (B, N_V, C) without a transpose, then takes the softmax
+    over the last axis, so each joint attends to a scrambled block of (channel, joint) keys.
     """
     inputs = ("state", "prev_action", "history")
 
-    def __init__(self, n_s, n_a, n_p):
+    def __init__(self, n_s, n_a, n_p, attention="formula"):
         super().__init__()
-        self.n_a = n_a
+        self.n_a, self.released = n_a, check_choice("attention", attention, ATTENTIONS) == "released"
         self.conv = TemporalConv(1)
         self.features = mlp([CONV_FILTERS * self.conv.out_len, 128, 32], nn.ReLU(inplace=True))
         self.key = nn.Linear(32, n_a)
@@ -829,8 +847,13 @@ class DMAPActor(nn.Module):
         """K (B, C, N_A), columns summing to 1 over channels, and E = K^T V (B, N_A, N_V)."""
         b, c, t = history.shape
         f = self.features(self.conv(history.reshape(b * c, 1, t))).reshape(b, c, -1)
-        K = torch.softmax(self.key(f), dim=1)
-        return K, K.transpose(1, 2) @ self.value(f)
+        k, v = self.key(f), self.value(f)
+        if self.released:
+            K = torch.softmax(k.reshape(b, self.n_a, c), dim=2).transpose(1, 2)
+            v = v.reshape(b, N_V, c).transpose(1, 2)
+        else:
+            K = torch.softmax(k, dim=1)
+        return K, K.transpose(1, 2) @ v
 
     def act_from(self, obs, E):
         """Joint controller j on (s_t, a_{t-1}, e_j), all N_A of them in one bmm."""
@@ -885,12 +908,11 @@ def env_dims(env_name):
     return len(STATE_NAMES[env_name]), len(ACTION_NAMES[env_name]), len(MORPHOLOGY_NAMES[env_name])
 
 
-def build_nets(arch, env_name):
-    if arch not in ARCH_NETS:
-        raise DmapError(f"unknown arch {arch!r}: choose from {', '.join(ARCH_NETS)}")
-    actor_cls, critic_cls = ARCH_NETS[arch]
+def build_nets(arch, env_name, attention="formula"):
+    """(actor, critic) of an arch; `attention` is DMAP's option (the formula or the released code)."""
+    actor_cls, critic_cls = ARCH_NETS[check_choice("arch", arch, ARCH_NETS)]
     dims = env_dims(env_name)
-    return actor_cls(*dims), critic_cls(*dims)
+    return actor_cls(*dims, **({"attention": attention} if arch == "dmap" else {})), critic_cls(*dims)
 
 
 def n_params(module, trainable_only=False):
@@ -904,7 +926,20 @@ def n_params(module, trainable_only=False):
 # A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
 # =============================================================================================
 
-SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0}
+SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0,
+               # where the paper is silent, the authors' RLlib 1.6 SAC (sac_torch_policy):
+               "critic_loss": "huber",      # Huber (delta 1), a mean per critic; "mse": squared error
+               "per_priority": "mean",      # PER priority 0.5 (|td1| + |td2|); "max": the larger one
+               "per_weights": "buffer",     # IS weights / the buffer-wide largest; "batch": the batch's
+               "adam_eps": 1e-7,
+               # our deliberate deviation: RLlib (no_done_at_end false) ends the bootstrap at the
+               # 1000-step limit; "bootstrap" treats the limit as a truncation, as it is
+               "time_limit": "bootstrap"}
+SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
+               "per_weights": ("buffer", "batch"), "time_limit": ("bootstrap", "terminal")}
+# What a config written before a key existed meant (those cells were trained that way).
+LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
+                 "time_limit": "bootstrap", "attention": "formula"}
 
 
 def keep_freed_memory():
@@ -946,19 +981,21 @@ def pick(obs, module):
 class SAC:
     """Actor, twin critic + target, log alpha and their Adam optimisers (one object to save)."""
 
-    def __init__(self, arch, env_name, device="cpu", hp=SAC_HPARAMS):
+    def __init__(self, arch, env_name, device="cpu", hp=SAC_HPARAMS, attention="formula"):
         self.hp, self.device = dict(hp), torch.device(device)
-        self.actor, self.critic = (m.to(self.device) for m in build_nets(arch, env_name))
+        self.actor, self.critic = (m.to(self.device) for m in build_nets(arch, env_name, attention))
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(hp["initial_alpha"]), device=self.device, requires_grad=True)
         self.target_entropy = -float(env_dims(env_name)[1])
         trainable = [p for p in self.actor.parameters() if p.requires_grad]
-        adam = functools.partial(torch.optim.Adam, lr=hp["lr"], fused=True)  # one kernel per step, not per tensor
+        # fused: one kernel per step, not per tensor
+        adam = functools.partial(torch.optim.Adam, lr=hp["lr"], eps=hp["adam_eps"], fused=True)
         self.actor_opt, self.critic_opt = adam(trainable), adam(self.critic.parameters())
         self.alpha_opt = adam([self.log_alpha])
 
     def critic_loss(self, batch, weights=None):
-        """Clipped double-Q TD loss; returns it and |TD| per sample (the new PER priorities)."""
+        """Clipped double-Q TD loss, summed over the twins; returns it and |TD| per sample (the new
+        PER priorities: the twins' mean or max)."""
         with torch.no_grad():
             mean, log_std, _ = self.actor(pick(batch["next_obs"], self.actor))
             next_action, next_logp = squashed_sample(mean, log_std)
@@ -968,7 +1005,12 @@ class SAC:
         q = self.critic(pick(batch["obs"], self.critic), batch["action"])       # (2, B)
         td = q - target
         w = 1.0 if weights is None else weights
-        return (w * td.pow(2)).mean(1).sum(), td.abs().max(0).values.detach()
+        if self.hp["critic_loss"] == "huber":
+            per_sample = F.huber_loss(q, target.expand_as(q), reduction="none", delta=1.0)
+        else:
+            per_sample = td.pow(2)
+        priority = td.abs().mean(0) if self.hp["per_priority"] == "mean" else td.abs().max(0).values
+        return (w * per_sample).mean(1).sum(), priority.detach()
 
     def actor_alpha_loss(self, batch):
         mean, log_std, _ = self.actor(pick(batch["obs"], self.actor))
@@ -1053,6 +1095,11 @@ class SumTree:
     def total(self):
         return self.levels[-1].cumsum(0)[-1]
 
+    def min_positive(self):
+        """The smallest priority of a sampleable slot (retired and empty slots hold 0)."""
+        leaves = self.levels[0]
+        return torch.where(leaves > 0, leaves, torch.inf).min()
+
     def leaves(self, idx):
         return self.levels[0][idx]
 
@@ -1092,8 +1139,9 @@ class Replay:
     A slot is sampled only while the T slots before it still hold its history.
     """
 
-    def __init__(self, env_name, n_envs, capacity, prioritized, device="cpu"):
+    def __init__(self, env_name, n_envs, capacity, prioritized, device="cpu", per_weights="buffer"):
         n_s, n_a, n_p = env_dims(env_name)
+        self.per_weights = check_choice("per_weights", per_weights, SAC_CHOICES["per_weights"])
         self.n_s, self.n_envs, self.cap, self.device = n_s, n_envs, capacity // n_envs, torch.device(device)
         if self.cap <= 2 * T:
             raise DmapError(f"buffer_size {capacity} is too small for {n_envs} envs: give at least "
@@ -1144,9 +1192,13 @@ class Replay:
         else:
             total = self.tree.total()
             slots = self.tree.find(torch.rand(batch_size, dtype=torch.float64, device=self.device) * total)
-            prob = self.tree.leaves(slots) / total
-            weights = (self.n_envs * (self.n - lo) * prob) ** -PER_BETA
-            weights = (weights / weights.max()).float()
+            n = self.n_envs * (self.n - lo)
+            weights = (n * self.tree.leaves(slots) / total) ** -PER_BETA
+            # RLlib divides by the largest weight a stored slot could get (from the smallest
+            # priority), so a batch of only high-priority slots keeps weights below 1
+            largest = (n * self.tree.min_positive() / total) ** -PER_BETA if self.per_weights == "buffer" \
+                else weights.max()
+            weights = (weights / largest).float()
         return slots, self.gather(slots), weights
 
     def gather(self, slots):
@@ -1198,9 +1250,11 @@ def _worker_env(env_name, sigma, max_episode_steps):
 
 
 class Rollout:
-    """n_envs envs stepping in worker processes; tracks each stream's body, k and return."""
+    """n_envs envs stepping in worker processes; tracks each stream's body, k and return.
+    time_limit="terminal" stores a time-limit end as terminal (RLlib's way), else as truncated."""
 
-    def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS):
+    def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS, time_limit="bootstrap"):
+        self.limit_is_terminal = check_choice("time_limit", time_limit, SAC_CHOICES["time_limit"]) == "terminal"
         fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps)] * n_envs
         self.envs = gym.vector.AsyncVectorEnv(fns, context=ENV_WORKER_START,
                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -1214,7 +1268,8 @@ class Rollout:
         return {key: torch.as_tensor(value, device=device) for key, value in obs.items()}
 
     def step(self, action, replay, work=None):
-        """Step every env with `action` while `work()` runs here; store and return finished returns."""
+        """Step every env with `action` while `work()` runs here; store the transitions and return
+        the finished episodes as (return, forward speed m/s) pairs."""
         self.envs.step_async(action)
         if work is not None:
             work()
@@ -1223,9 +1278,11 @@ class Rollout:
         next_state = obs["state"].copy()
         if ended.any():
             next_state[ended] = np.stack([o["state"] for o in info["final_obs"][ended]])
-        replay.add(self.obs["state"], action, reward, next_state, terminated, self.morphology, self.k)
+        done = ended if self.limit_is_terminal else terminated
+        replay.add(self.obs["state"], action, reward, next_state, done, self.morphology, self.k)
         self.ep_return += reward
-        finished = self.ep_return[ended].tolist()
+        speed = info["final_info"]["speed"][ended] if ended.any() else []
+        finished = list(zip(self.ep_return[ended].tolist(), np.asarray(speed, float).tolist()))
         self.ep_return[ended], self.k = 0.0, np.where(ended, 0, self.k + 1).astype(np.int32)
         self.obs, self.morphology = obs, info["morphology"].astype(np.float32)
         return finished
@@ -1254,7 +1311,8 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
         raise DmapError(f"seed must be a non-negative integer, got {seed}")
     cfg = {"env": env_name, "arch": arch, "sigma": check_sigma(sigma), "seed": seed, "profile": profile,
            "buffer_size": REPLAY_SIZE[env_name], "prioritized": PRIORITIZED[env_name], **SAC_HPARAMS,
-           **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch == "rma" else {})}
+           **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch == "rma" else {}),
+           **({"attention": "formula"} if arch == "dmap" else {})}
     unknown = set(overrides) - set(cfg)
     if unknown:
         raise DmapError(f"unknown config keys {sorted(unknown)}")
@@ -1265,10 +1323,16 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
         check_positive(key, cfg[key], integer=False)
     if cfg["learning_starts"] < 0:
         raise DmapError(f"learning_starts must be >= 0, got {cfg['learning_starts']}")
+    for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS}).items():
+        if key in cfg:
+            check_choice(key, cfg[key], allowed)
+    check_positive("adam_eps", cfg["adam_eps"], integer=False)
     return cfg
 
 
 def config_diff(stored, wanted):
+    """The keys whose values differ; a key the stored config predates takes its legacy value."""
+    stored = {k: v for k, v in LEGACY_CONFIG.items() if k in wanted} | stored
     keys = (set(stored) | set(wanted)) - set(NOT_IN_CONFIG_IDENTITY)
     return sorted(k for k in keys if stored.get(k) != wanted.get(k))
 
@@ -1337,8 +1401,8 @@ def _stop_signals():
             signal.signal(s, h)
 
 
-CURVE_COLUMNS = ("env_step", "wall_s", "updates", "episodes", "train_return", "alpha", "critic_loss",
-                 "actor_loss")
+CURVE_COLUMNS = ("env_step", "wall_s", "updates", "episodes", "train_return", "train_speed", "alpha",
+                 "critic_loss", "actor_loss")
 
 
 def curve_csv(rows):
@@ -1446,8 +1510,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     torch.set_num_threads(check_positive("threads", threads))
     torch.manual_seed(cfg["seed"])
     rng = np.random.default_rng(cfg["seed"])
-    sac = SAC(cfg["arch"], cfg["env"], device, {k: cfg[k] for k in SAC_HPARAMS})
-    replay = Replay(cfg["env"], cfg["num_envs"], cfg["buffer_size"], cfg["prioritized"], device)
+    sac = SAC(cfg["arch"], cfg["env"], device, {k: cfg[k] for k in SAC_HPARAMS}, cfg.get("attention", "formula"))
+    replay = Replay(cfg["env"], cfg["num_envs"], cfg["buffer_size"], cfg["prioritized"], device, cfg["per_weights"])
     run = {"step": 0, "updates": 0, "credit": 0.0, "wall_s": 0.0, "episodes": 0, "recent": [], "curve": []}
     ckpt_path = d / "checkpoint.pt"
     if status == "resume":
@@ -1464,7 +1528,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     log(f"replay: {replay.cap * replay.n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
         f"({replay.nbytes() / (replay.cap * replay.n_envs) / raw:.2f}x the raw transition size), "
         f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s)")
-    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], run["step"]))
+    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], run["step"]),
+                      time_limit=cfg["time_limit"])
     sums = {"n": 0, "critic_loss": 0.0, "actor_loss": 0.0}
     n_a = env_dims(cfg["env"])[1]
 
@@ -1490,9 +1555,10 @@ def train_sac(cfg, d, status, device, threads, progress, log):
 
     def log_row():
         n = max(sums["n"], 1)
-        recent = run["recent"][-10:]
+        recent = np.array(run["recent"][-10:], float).reshape(-1, 2)   # (return, speed) of the last 10
+        mean = recent.mean(0) if len(recent) else (float("nan"),) * 2
         run["curve"].append({"env_step": run["step"], "wall_s": round(run["wall_s"], 3), "updates": run["updates"],
-                             "episodes": run["episodes"], "train_return": float(np.mean(recent)) if recent else float("nan"),
+                             "episodes": run["episodes"], "train_return": float(mean[0]), "train_speed": float(mean[1]),
                              "alpha": float(sac.log_alpha.detach().exp()),
                              "critic_loss": sums["critic_loss"] / n if sums["n"] else float("nan"),
                              "actor_loss": sums["actor_loss"] / n if sums["n"] else float("nan")})
@@ -1524,7 +1590,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                 run["recent"] = (run["recent"] + finished)[-10:]
                 run["wall_s"] += time.perf_counter() - t0
                 rate = (run["step"] - step_start) / (time.perf_counter() - t_start)
-                status = f"{rate:.0f} steps/s, return {run['recent'][-1] if run['recent'] else float('nan'):.0f}"
+                last = run["recent"][-1] if run["recent"] else (float("nan"),) * 2
+                status = f"{rate:.0f} steps/s, return {last[0]:.0f}, {last[1]:.2f} m/s"
                 if crossed(run["step"], cfg["log_every"]) or run["step"] >= cfg["env_steps"]:
                     log_row()
                     if progress and bar is None:
@@ -1598,7 +1665,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
                     with torch.no_grad():
                         mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
                         action = squashed_sample(mean, log_std)[0].cpu().numpy()
-                    run["returns"] += rollout.step(action, data)
+                    run["returns"] += [ret for ret, _ in rollout.step(action, data)]
                     run["step"] += cfg["num_envs"]
                     if stop["signal"] is not None:
                         save_checkpoint(learner_state())
@@ -1677,7 +1744,7 @@ def load_policy(d):
     check_policy_file(d)
     state = _torch_load(d / "policy.pt")
     cfg = state["config"]
-    actor, _ = build_nets(cfg["arch"], cfg["env"])
+    actor, _ = build_nets(cfg["arch"], cfg["env"], cfg.get("attention", "formula"))
     actor.load_state_dict(state["actor"])
     return actor.eval().requires_grad_(False), cfg
 
@@ -1692,22 +1759,26 @@ def cell_dir(root, env_name, arch, sigma, seed):
     return Path(root) / env_name / arch / f"sigma{sigma}" / f"seed{seed}"
 
 
-def eval_path(root, env_name, arch, sigma, seed, test_sigma):
-    return cell_dir(root, env_name, arch, sigma, seed) / f"eval_sigma{test_sigma}.json"
+def eval_path(root, env_name, arch, sigma, seed, test_sigma, n_bodies=TESTSET_SIZE):
+    """The body count is part of an eval's identity: a quick look (--bodies 5) gets its own file
+    and never overwrites the full results."""
+    tail = "" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}"
+    return cell_dir(root, env_name, arch, sigma, seed) / f"eval_sigma{test_sigma}{tail}.json"
 
 
-def load_eval(path, env_name, test_sigma):
-    """(per-body returns, profile) of one eval file, refused when its test set is no longer ours."""
+def load_eval(path, env_name, test_sigma, field="returns"):
+    """(per-body values of `field`, profile) of one eval file, refused when its test set is no
+    longer ours; the values are None for a field the file lacks (speeds before they were kept)."""
     try:
         data = json.loads(Path(path).read_text())
-        returns = np.asarray(data["returns"], dtype=np.float64)
+        values = None if field not in data else np.asarray(data[field], dtype=np.float64)
         stored, profile = data["testset_sha256"], data["profile"]
     except (ValueError, KeyError, TypeError) as e:
         raise DmapError(f"{path} is corrupt ({e}): delete it and re-run `python dmap.py eval`") from None
     if stored != load_testset(env_name, test_sigma)[1]:
         raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
                         "and re-run `python dmap.py eval`")
-    return returns, profile
+    return values, profile
 
 
 # --- Zero-shot evaluation ---------------------------------------------------------------------
@@ -1719,7 +1790,8 @@ EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial
 def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_BATCH,
                     max_episode_steps=MAX_EPISODE_STEPS):
     """One deterministic episode, a = tanh(mean), per body; all bodies step together and share
-    one policy call per step, padded to `batch` rows. Returns (returns, lengths)."""
+    one policy call per step, padded to `batch` rows. Returns {"returns", "lengths", "distances",
+    "speeds"}: arrays over the bodies; a distance (m) and speed (m/s) are the torso's at the end."""
     n = len(bodies)
     if not 0 < n <= batch:
         raise DmapError(f"evaluate_bodies takes 1..{batch} bodies, got {n}")
@@ -1730,6 +1802,7 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
     morphology[:n] = torch.as_tensor(bodies, dtype=torch.float32)
     padded = {key: torch.zeros((batch,) + value.shape) for key, value in obs[0].items()}
     returns, lengths, live = np.zeros(n), np.zeros(n, np.int64), np.ones(n, bool)
+    distances, speeds = np.zeros(n), np.zeros(n)
     kwargs = {"ablate": True} if ablate else {}
     try:
         while live.any():
@@ -1739,14 +1812,15 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
                 mean = actor(pick(dict(padded, morphology=morphology), actor), **kwargs)[0]
             action = torch.tanh(mean[:n]).numpy()
             for i in np.flatnonzero(live):
-                obs[i], reward, terminated, truncated, _ = envs[i].step(action[i])
+                obs[i], reward, terminated, truncated, info = envs[i].step(action[i])
                 returns[i] += reward
                 lengths[i] += 1
+                distances[i], speeds[i] = info["distance"], info["speed"]
                 live[i] = not (terminated or truncated)
     finally:
         for env in envs:
             env.close()
-    return returns, lengths
+    return {"returns": returns, "lengths": lengths, "distances": distances, "speeds": speeds}
 
 
 def _eval_chunk(args):
@@ -1768,8 +1842,9 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
     check_positive("jobs", jobs)
     written, code = [], code_version()
     for test_sigma in test_sigmas:
-        path = eval_path(root, env_name, arch, sigma, seed, test_sigma)
-        if path.exists() and not force and len(load_eval(path, env_name, test_sigma)[0]) == n_bodies:
+        path = eval_path(root, env_name, arch, sigma, seed, test_sigma, n_bodies)
+        kept = load_eval(path, env_name, test_sigma, "speeds")[0] if path.exists() and not force else None
+        if kept is not None and len(kept) == n_bodies:   # files from before speeds were kept are redone
             continue
         bodies, sha = load_testset(env_name, test_sigma)
         bodies = bodies[:n_bodies]
@@ -1780,15 +1855,17 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
         else:
             with _process_pool(min(jobs, len(chunks))) as pool:
                 results = list(pool.map(_eval_chunk, chunks))
-        returns = np.concatenate([r for r, _ in results])
-        lengths = np.concatenate([n for _, n in results])
+        out = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
+        returns = out["returns"]
         write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": sigma, "seed": seed,
                                        "test_sigma": test_sigma, "testset_sha256": sha,
                                        "profile": meta["profile"], "policy_sha256": meta["policy_sha256"],
                                        "deterministic": True, "evaluated_at": code,
-                                       "returns": returns.round(6).tolist(),
-                                       "lengths": lengths.tolist()}) + "\n")
-        log(f"{path}: mean return {returns.mean():.1f} over {len(returns)} bodies")
+                                       "returns": returns.round(6).tolist(), "lengths": out["lengths"].tolist(),
+                                       "distances": out["distances"].round(6).tolist(),
+                                       "speeds": out["speeds"].round(6).tolist()}) + "\n")
+        log(f"{path}: mean return {returns.mean():.1f}, median speed {np.median(out['speeds']):.2f} m/s "
+            f"over {len(returns)} bodies")
         written.append(path)
     return written
 
@@ -1801,16 +1878,17 @@ def _process_pool(jobs):
     return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"))
 
 
-def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None):
-    """{seed: per-body returns} of the seeds evaluated on the first n_bodies test bodies (and
-    trained with `profile`, when given: a table never mixes budgets)."""
+def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None,
+                 field="returns"):
+    """{seed: per-body `field` (returns, speeds, ...)} of the seeds evaluated on the first n_bodies
+    test bodies (and trained with `profile`, when given: a table never mixes budgets)."""
     found = {}
     for seed in seeds:
-        path = eval_path(root, env_name, arch, sigma, seed, test_sigma)
+        path = eval_path(root, env_name, arch, sigma, seed, test_sigma, n_bodies)
         if path.exists():
-            returns, trained_with = load_eval(path, env_name, test_sigma)
-            if len(returns) == n_bodies and profile in (None, trained_with):
-                found[seed] = returns
+            values, trained_with = load_eval(path, env_name, test_sigma, field)
+            if values is not None and len(values) == n_bodies and profile in (None, trained_with):
+                found[seed] = values
     return found
 
 
@@ -2451,7 +2529,7 @@ def fig_limb_sweep(ctx):
     for i, leg in enumerate(legs):
         bodies[i * len(fractions):(i + 1) * len(fractions), names.index(leg)] = -fractions
     returns = np.array([np.concatenate([evaluate_bodies(a, "ant", bodies[i:i + EVAL_BATCH], [EVAL_SEED] * len(
-        bodies[i:i + EVAL_BATCH]), max_episode_steps=ctx["episode_steps"])[0] for i in range(0, len(bodies), EVAL_BATCH)])
+        bodies[i:i + EVAL_BATCH]), max_episode_steps=ctx["episode_steps"])["returns"] for i in range(0, len(bodies), EVAL_BATCH)])
         for a in actors]).reshape(len(actors), len(legs), len(fractions))
     fig, ax = plt.subplots(figsize=(4, 2.8))
     for i, leg in enumerate(legs):
@@ -2783,9 +2861,10 @@ def testsets(force):
         click.echo(f"wrote {path.relative_to(ROOT)}")
 
 
-# Torch threads of one `train`: 2 beat 1 on this 2-core machine (bench, simple hopper UTD 1: 124 vs 108
-# env steps/s; the env workers mostly wait). Runs stay bit-identical for a fixed thread count.
-DEFAULT_THREADS = min(2, os.cpu_count() or 1)
+# Torch threads of one `train`: 1. Two threads gained ~15 % alone on 2 cores (simple hopper UTD 1: 124
+# vs 108 env steps/s) but crawl beside any other busy process (a smoke run 2 s -> 33-39 s), and a
+# grid runs one cell per core anyway. Runs are bit-identical for a fixed thread count.
+DEFAULT_THREADS = 1
 
 
 @cli.command("train")
@@ -2801,6 +2880,16 @@ DEFAULT_THREADS = min(2, os.cpu_count() or 1)
 @click.option("--buffer-size", type=int, help="Replay capacity (transitions).")
 @click.option("--log-every", type=int, help="Env steps between curve.csv rows.")
 @click.option("--checkpoint-every", type=int, help="Env steps between checkpoints.")
+@click.option("--critic-loss", type=click.Choice(SAC_CHOICES["critic_loss"]), help="Default: huber (RLlib).")
+@click.option("--per-priority", type=click.Choice(SAC_CHOICES["per_priority"]),
+              help="PER priority from the twins' |TD|. Default: mean (RLlib).")
+@click.option("--per-weights", type=click.Choice(SAC_CHOICES["per_weights"]),
+              help="Importance weights normalised by the buffer's or the batch's largest. Default: buffer (RLlib).")
+@click.option("--adam-eps", type=float, help="Default: 1e-7 (RLlib).")
+@click.option("--time-limit", type=click.Choice(SAC_CHOICES["time_limit"]),
+              help="Bootstrap at the 1000-step limit (default) or treat it as terminal (RLlib).")
+@click.option("--attention", type=click.Choice(ATTENTIONS), help="DMAP only: the paper's formula (default) "
+              "or the authors' released computation.")
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=DEFAULT_THREADS, show_default=True, help="Torch threads.")
 @click.option("--force", is_flag=True, help="Retrain even if the cell exists (or has another config).")
