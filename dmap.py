@@ -1313,9 +1313,10 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
            "buffer_size": REPLAY_SIZE[env_name], "prioritized": PRIORITIZED[env_name], **SAC_HPARAMS,
            **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch == "rma" else {}),
            **({"attention": "formula"} if arch == "dmap" else {})}
-    unknown = set(overrides) - set(cfg)
+    unknown = {k for k, v in overrides.items() if v is not None} - set(cfg)
     if unknown:
-        raise DmapError(f"unknown config keys {sorted(unknown)}")
+        only = " (attention applies to dmap only)" if unknown == {"attention"} else ""
+        raise DmapError(f"unknown config keys {sorted(unknown)}{only}")
     cfg.update({k: v for k, v in overrides.items() if v is not None})
     for key in ("env_steps", "num_envs", "buffer_size", "batch_size", "log_every", "checkpoint_every"):
         check_positive(key, cfg[key])
