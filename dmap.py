@@ -2063,6 +2063,7 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
 
 P_BOLD = 1e-3
 MISSING = "—"
+STANDING_SPEED, STANDING_MARK = 0.1, "†"   # median test-body speed (m/s) below which a cell stands
 PAIR_TABLES = {  # label: (archs compared, caption)
     "tab:oracle_adapt": (("rma", "oracle"), "IID performance of RMA and Oracle, mean episode reward ± SEM."),
     "tab:dmap_ablation": (("dmap", "dmap-ne"), "IID performance of DMAP and non-encoding/ablated (ne) DMAP, "
@@ -2148,12 +2149,17 @@ def paper_results():
     return out
 
 
-def _cell(results, n_seeds, paper=None):
-    """The text of one table cell; fewer seeds than asked are said in the text."""
+def _cell(results, n_seeds, paper=None, speeds=None):
+    """The text of one table cell: mean ± SEM of the returns, the median test-body speed (m/s;
+    marked standing below STANDING_SPEED), and fewer seeds than asked, if so."""
     text = MISSING
     if results:
         mean, sem = mean_sem(results)
-        text = f"{mean:.0f} ± {sem:.0f}" + ("" if len(results) == n_seeds else f" ({len(results)}/{n_seeds} seeds)")
+        speed = float(np.median(np.concatenate(list(speeds.values())))) if speeds else None
+        gait = (f", speed {MISSING}" if speed is None else
+                f", {speed:.2f} m/s" + (f" {STANDING_MARK}" if speed < STANDING_SPEED else ""))
+        text = (f"{mean:.0f} ± {sem:.0f}{gait}"
+                + ("" if len(results) == n_seeds else f" ({len(results)}/{n_seeds} seeds)"))
     return text if paper is None else f"{text} (paper {paper[0]:.0f} ± {paper[1]:.0f})"
 
 
@@ -2165,11 +2171,18 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
     updates = round((budget["env_steps"] - budget["learning_starts"]) * budget["utd"])
     caption_tail = (f" Profile `{profile}` ({budget['env_steps']:,} env steps and {updates:,} gradient updates per cell, "
                     f"UTD {budget['utd']}), "
-                    f"{len(seeds)} seed(s) x {n_bodies} test bodies per cell; bold: paired t-test p < {P_BOLD:g}."
+                    f"{len(seeds)} seed(s) x {n_bodies} test bodies per cell"
+                    + (f"; bold: paired t-test p < {P_BOLD:g}. " if label in PAIR_TABLES else ". ")
+                    + f"m/s: the median forward speed of the test bodies; {STANDING_MARK}: standing, a median "
+                    f"below {STANDING_SPEED} m/s (a return near 900 over 1000 steps is a body that stands still)."
                     + (" In parentheses: the paper's value." if compare_paper else ""))
 
     def results(e, a, trained, tested):
         return cell_results(root, e, a, trained, seeds, tested, n_bodies, profile)
+
+    def cell(e, a, trained, tested):
+        speeds = cell_results(root, e, a, trained, seeds, tested, n_bodies, profile, "speeds")
+        return _cell(results(e, a, trained, tested), len(seeds), paper.get((e, trained, tested, a)), speeds)
     if label in PAIR_TABLES:
         archs, caption = PAIR_TABLES[label]
         header = ["σ"] + [f"{ENV_LABELS[e]} {ARCH_LABELS[a]}" for e in envs for a in archs]
@@ -2181,8 +2194,7 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
                 p = paired_p(*res) if all(res) else float("nan")
                 means = [mean_sem(r)[0] if r else None for r in res]
                 best = int(np.argmax(means)) if all(m is not None for m in means) else -1
-                row += [(_cell(r, len(seeds), paper.get((e, sigma, sigma, a))), p < P_BOLD and i == best)
-                        for i, (a, r) in enumerate(zip(archs, res))]
+                row += [(cell(e, a, sigma, sigma), p < P_BOLD and i == best) for i, a in enumerate(archs)]
             rows.append(row)
         return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
     train_sigma, caption = GRID_TABLES[label]
@@ -2192,8 +2204,7 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
         for sigma in (sigmas if train_sigma is None else SIGMAS_TEST):
             trained = sigma if train_sigma is None else train_sigma
             rows.append([(f"{ENV_LABELS[e]} σ={sigma}", False)] + [
-                (_cell(results(e, a, trained, sigma), len(seeds), paper.get((e, trained, sigma, a))), False)
-                for a in ALL_ARCH_ORDER])
+                (cell(e, a, trained, sigma), False) for a in ALL_ARCH_ORDER])
     return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
 
 

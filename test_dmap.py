@@ -170,6 +170,20 @@ def test_bad_input_is_one_clear_error():
         env.unwrapped.set_morphology([0, np.nan, 0, 0, 0])
 
 
+def test_gait_fields_a_body_at_rest_has_speed_zero_and_a_pushed_body_moves():
+    env = dmap.make_env("hopper", 0.3)
+    env.reset(seed=0)
+    for _ in range(30):
+        info = env.step(np.zeros(3, np.float32))[4]
+    assert abs(info["distance"]) < 0.05 and abs(info["speed"]) < 0.1
+    u = env.unwrapped
+    u._p.resetBaseVelocity(u.robot.objects[0], [2.0, 0, 0], [0, 0, 0])
+    before = info["distance"]
+    info = env.step(np.zeros(3, np.float32))[4]
+    assert info["distance"] - before > 0.01 and info["speed"] == pytest.approx(info["distance"] / (31 * 0.0165))
+    env.close()
+
+
 def test_amputated_limb_is_still_a_valid_body():
     env = gym.make(dmap.GYM_IDS["ant"])
     p = np.zeros(9)
@@ -352,6 +366,68 @@ def test_dmap_attention_is_over_channels():
     torch.testing.assert_close(E2, E, atol=1e-5, rtol=1e-5)
 
 
+def authors_released_attention(f, key, value, b, c, n_a, n_v):
+    """The authors' get_keys_and_values + matmul, as loops: their flat (B*C, .) outputs are
+    reshaped to (B, N_A, C) and (B, N_V, C) in memory order, softmax over the last axis."""
+    flat_k, flat_v = key(f), value(f)                                   # (B*C, N_A), (B*C, N_V)
+    E = torch.zeros(b, n_a, n_v)
+    for i in range(b):
+        k_rows = flat_k[i * c:(i + 1) * c].reshape(-1)                  # memory order of the block
+        v_rows = flat_v[i * c:(i + 1) * c].reshape(-1)
+        keys = torch.stack([torch.stack([k_rows[j * c + ch] for ch in range(c)]) for j in range(n_a)])
+        vals = torch.stack([torch.stack([v_rows[m * c + ch] for ch in range(c)]) for m in range(n_v)])
+        keys = torch.softmax(keys, dim=1)
+        for j in range(n_a):
+            for m in range(n_v):
+                E[i, j, m] = sum(keys[j, ch] * vals[m, ch] for ch in range(c))
+    return E
+
+
+def test_released_attention_is_the_authors_computation():
+    torch.manual_seed(0)
+    actor = dmap.DMAPActor(*dmap.env_dims("hopper"), attention="released")
+    obs = obs_batch("hopper", b=2)
+    K, E = actor.attention(obs["history"])
+    b, c, t = obs["history"].shape
+    f = actor.features(actor.conv(obs["history"].reshape(b * c, 1, t)))
+    expected = authors_released_attention(f, actor.key, actor.value, b, c, 3, dmap.N_V)
+    torch.testing.assert_close(E, expected, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(K.sum(1), torch.ones(b, 3))             # still sums to 1 per joint
+    formula = dmap.DMAPActor(*dmap.env_dims("hopper"))
+    formula.load_state_dict(actor.state_dict())                         # same weights, other K
+    assert not torch.allclose(formula.attention(obs["history"])[1], E)
+
+
+def test_huber_loss_and_priorities_are_rllibs():
+    """Hand-computed: twin TDs (0.5, -3) and (2, 0.25) -> Huber 0.125, 2.5 | 1.5, 0.03125."""
+    sac = dmap.SAC("simple", "hopper")
+    q = torch.tensor([[1.5, 2.0], [-2.0, 1.25]])                       # (twin, B)
+    target = torch.tensor([1.0, 0.0]) + torch.tensor([0.0, 1.0])        # q - target: [[0.5, 1], [-3, 0.25]]
+    class Fixed(torch.nn.Module):
+        inputs = ("state",)
+
+        def __init__(self, out):
+            super().__init__()
+            self.out = out
+
+        def forward(self, obs, action):
+            return self.out
+    sac.critic, sac.critic_target = Fixed(q), Fixed(torch.zeros(2, 2))
+    batch = dmap.random_batch("hopper", 2)
+    batch["reward"], batch["done"] = target, torch.ones(2)              # done: target = reward
+    loss, priority = sac.critic_loss(batch)
+    huber = np.array([[0.125, 0.5], [2.5, 0.03125]])
+    assert float(loss) == pytest.approx(huber.mean(1).sum())
+    torch.testing.assert_close(priority, torch.tensor([1.75, 0.625]))   # 0.5 (|td1| + |td2|)
+    w = torch.tensor([0.5, 1.0])
+    assert float(sac.critic_loss(batch, w)[0]) == pytest.approx((huber * [0.5, 1.0]).mean(1).sum())
+    sac.hp.update(critic_loss="mse", per_priority="max")
+    loss, priority = sac.critic_loss(batch)
+    assert float(loss) == pytest.approx((np.array([[0.5, 1.0], [-3.0, 0.25]]) ** 2).mean(1).sum())
+    torch.testing.assert_close(priority, torch.tensor([3.0, 1.0]))
+    assert dmap.SAC("simple", "hopper").actor_opt.defaults["eps"] == 1e-7
+
+
 def test_each_joint_controller_reads_only_its_own_encoding():
     torch.manual_seed(0)
     actor, _ = dmap.build_nets("dmap", "hopper")
@@ -478,7 +554,7 @@ def test_replay_history_equals_the_online_history():
 
 
 def test_prioritised_sampling_follows_priorities():
-    replay = dmap.Replay("hopper", 1, 200, prioritized=True)
+    replay = dmap.Replay("hopper", 1, 200, prioritized=True, per_weights="batch")
     for i in range(300):   # wraps: the T slots before the oldest are retired (priority 0)
         replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
                    np.zeros((1, 5)), np.array([i]))
@@ -493,6 +569,22 @@ def test_prioritised_sampling_follows_priorities():
     total = p.sum() + (len(live) - 2) * 1.0
     share = (slots == int(live[0])).float().mean().item()
     assert abs(share - p[0] / total) < 0.01 and w.max() == 1.0 and w.min() > 0
+
+
+def test_importance_weights_are_normalised_by_the_buffer_wide_largest():
+    """RLlib: w_i = (N P(i))^-beta / (N P_min)^-beta, P_min from the smallest stored priority."""
+    replay = dmap.Replay("hopper", 1, 200, prioritized=True)
+    for i in range(100):
+        replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
+                   np.zeros((1, 5)), np.array([i]))
+    replay.sample(1)
+    priority = np.linspace(0.5, 4.0, 100)
+    replay.update_priorities(torch.arange(100), torch.as_tensor(priority))
+    slots, _, w = replay.sample(64)
+    p = (priority + dmap.PER_EPS) ** dmap.PER_ALPHA
+    expected = (p[slots.numpy()] / p.min()) ** -dmap.PER_BETA
+    np.testing.assert_allclose(w.numpy(), expected, rtol=1e-6)
+    assert w.max() < 1.0 or slots.eq(0).any()
 
 
 @pytest.mark.parametrize("n", [1, 64, 65, 4097, 300_000])
@@ -636,6 +728,24 @@ def test_finished_cell_is_skipped_and_a_changed_config_refused(tmp_path):
     assert json.loads((d / "config.json").read_text())["utd"] == 0.5
 
 
+def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
+    d = dmap.train(smoke_cfg(critic_loss="mse"), tmp_path, progress=False, log=lambda *_: None)
+    with pytest.raises(dmap.DmapError, match=r"critic_loss: stored 'mse' != asked 'huber'"):
+        dmap.train(smoke_cfg(), tmp_path, progress=False, log=lambda *_: None)
+    # a config written before the key existed was trained with the legacy SAC
+    stored = json.loads((d / "config.json").read_text())
+    legacy = {k: v for k, v in stored.items() if k not in dmap.LEGACY_CONFIG}
+    assert dmap.config_diff(legacy, smoke_cfg(critic_loss="mse", per_priority="max", per_weights="batch",
+                                              adam_eps=1e-8)) == []
+    assert "critic_loss" in dmap.config_diff(legacy, smoke_cfg())
+    with pytest.raises(dmap.DmapError, match="attention applies to dmap only"):
+        smoke_cfg(attention="released")
+    with pytest.raises(dmap.DmapError, match="unknown critic_loss"):
+        smoke_cfg(critic_loss="l1")
+    rows = (d / "curve.csv").read_text().splitlines()
+    assert "train_speed" in rows[0].split(",")
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
     real_update, calls = dmap.SAC.update, {"n": 0}
 
@@ -700,7 +810,20 @@ def test_a_body_is_evaluated_the_same_alone_or_in_a_batch(trained_cells):
     bodies = dmap.load_testset("hopper", 0.3)[0][:3]
     together = dmap.evaluate_bodies(actor, "hopper", bodies, range(3))
     alone = dmap.evaluate_bodies(actor, "hopper", bodies[1:2], [1])
-    assert together[0][1] == alone[0][0] and together[1][1] == alone[1][0]
+    for key in ("returns", "lengths", "distances", "speeds"):
+        assert together[key][1] == alone[key][0], key
+
+
+def test_a_policy_that_does_nothing_has_speed_zero():
+    class Still(torch.nn.Module):
+        inputs = ("state",)
+
+        def forward(self, obs):   # zero torques: Half Cheetah slumps where it stands (never terminates)
+            return torch.zeros(len(obs["state"]), 6), torch.zeros(len(obs["state"]), 6), {}
+    out = dmap.evaluate_bodies(Still(), "half_cheetah", dmap.load_testset("half_cheetah", 0.3)[0][:4], range(4),
+                               max_episode_steps=200)
+    assert (out["lengths"] == 200).all() and (np.abs(out["speeds"]) < 0.15).all()
+    assert np.median(np.abs(out["speeds"])) < 0.05
 
 
 def test_rma_phase2_lowers_its_loss_and_keeps_the_oracle_frozen(trained_cells):
@@ -719,8 +842,12 @@ def test_rma_phase2_lowers_its_loss_and_keeps_the_oracle_frozen(trained_cells):
 def test_dmap_ne_uses_the_dmap_weights_and_differs(trained_cells):
     for arch in ("dmap", "dmap-ne"):
         dmap.evaluate_cell(trained_cells, "hopper", arch, 0.3, 0, [0.3], n_bodies=3, log=lambda *_: None)
-    files = {a: json.loads(dmap.eval_path(trained_cells, "hopper", a, 0.3, 0, 0.3).read_text())
+    files = {a: json.loads(dmap.eval_path(trained_cells, "hopper", a, 0.3, 0, 0.3, 3).read_text())
              for a in ("dmap", "dmap-ne")}
+    assert len(files["dmap"]["speeds"]) == 3 and len(files["dmap"]["distances"]) == 3
+    steps = np.array(files["dmap"]["lengths"]) * 0.0165
+    np.testing.assert_allclose(files["dmap"]["speeds"], np.array(files["dmap"]["distances"]) / steps, atol=1e-5)
+    assert not dmap.eval_path(trained_cells, "hopper", "dmap", 0.3, 0, 0.3).exists()   # 3 bodies: own file
     assert files["dmap"]["policy_sha256"] == files["dmap-ne"]["policy_sha256"]
     assert files["dmap"]["returns"] != files["dmap-ne"]["returns"]
     assert files["dmap-ne"]["evaluated_at"] == dmap.code_version()   # the code that evaluated it
@@ -734,16 +861,20 @@ def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
     for arch, shift in arch_shifts.items():
         for seed in seeds:
             returns = np.round(body + shift + rng.normal(0, 20, n), 1)
+            speeds = np.round(np.full(n, 0.02) if arch == "tcn" else rng.uniform(0.3, 0.6, n), 3)
             dmap.write_atomic(dmap.eval_path(root, "hopper", arch, 0.3, seed, 0.3), json.dumps(
-                {"returns": returns.tolist(), "testset_sha256": checksum, "profile": "smoke"}))
+                {"returns": returns.tolist(), "speeds": speeds.tolist(), "testset_sha256": checksum,
+                 "profile": "smoke"}))
 
 
 EXPECTED_TCN_DMAP = """**tab:tcn_dmap_iid**: IID performance of TCN and DMAP, mean episode reward ± SEM. Profile `smoke` \
-(600 env steps and 75 gradient updates per cell, UTD 0.25), 2 seed(s) x 100 test bodies per cell; bold: paired t-test p < 0.001.
+(600 env steps and 75 gradient updates per cell, UTD 0.25), 2 seed(s) x 100 test bodies per cell; bold: paired t-test p < 0.001. \
+m/s: the median forward speed of the test bodies; †: standing, a median below 0.1 m/s (a return near 900 over 1000 \
+steps is a body that stands still).
 
 | σ | Hopper TCN | Hopper DMAP |
 |---|---|---|
-| σ = 0.3 | 1014 ± 14 | **1028 ± 14** |
+| σ = 0.3 | 1014 ± 14, 0.02 m/s † | **1028 ± 14, 0.45 m/s** |
 """
 
 
@@ -885,7 +1016,7 @@ def test_table_cells_from_result_files(tmp_path):
     table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
     all_simple = np.concatenate([data["simple", 0], data["simple", 1]])
     simple_cell, oracle_cell = table["rows"][0][1], table["rows"][0][2]
-    assert simple_cell == (f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}", False)
+    assert simple_cell == (f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}, speed —", False)
     p = stats.ttest_rel((data["simple", 0] + data["simple", 1]) / 2,
                         (data["oracle", 0] + data["oracle", 1]) / 2).pvalue
     assert dmap.paired_p({0: data["simple", 0], 1: data["simple", 1]},
@@ -958,8 +1089,11 @@ def test_committed_cells_re_evaluate_to_their_stored_returns():
     assert cfg["profile"] == stored["profile"] and stored["policy_sha256"] == json.loads(
         (cells[0] / "meta.json").read_text())["policy_sha256"]
     bodies = dmap.load_testset(env_name, sigma)[0][:3]
-    returns, lengths = dmap.evaluate_bodies(actor, env_name, bodies, range(3))
-    assert np.round(returns, 6).tolist() == stored["returns"][:3] and lengths.tolist() == stored["lengths"][:3]
+    out = dmap.evaluate_bodies(actor, env_name, bodies, range(3))
+    assert np.round(out["returns"], 6).tolist() == stored["returns"][:3]
+    assert out["lengths"].tolist() == stored["lengths"][:3]
+    if "speeds" in stored:
+        assert np.round(out["speeds"], 6).tolist() == stored["speeds"][:3]
 
 
 def test_committed_artifacts_stay_small():
