@@ -780,8 +780,10 @@ class TemporalConv(nn.Module):
         self.out_len = conv_out_len(T)
 
     def forward(self, x):
-        if not (self.banded and torch.is_autocast_enabled(x.device.type)):
-            return self.net(x)
+        return self.as_gemms(x) if self.banded and torch.is_autocast_enabled(x.device.type) else self.net(x)
+
+    def as_gemms(self, x):
+        """The same stack, each layer x (N, c_in * l_in) @ W (c_in * l_in, c_out * l_out) + b."""
         x = x.flatten(1)
         for i, conv in enumerate(self.net[:-1:2]):
             w = torch.cat([conv.weight.flatten(), conv.weight.new_zeros(1)])[getattr(self, f"band{i}")]

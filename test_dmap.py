@@ -398,6 +398,39 @@ def test_released_attention_is_the_authors_computation():
     assert not torch.allclose(formula.attention(obs["history"])[1], E)
 
 
+def test_banded_gemms_equal_conv1d_in_fp32_forward_and_gradients():
+    torch.manual_seed(0)
+    conv = dmap.TemporalConv(1, banded=True)
+    x = torch.randn(64, 1, dmap.T, requires_grad=True)
+    outs, grads = [], []
+    for fn in (conv.net, conv.as_gemms):
+        conv.zero_grad()
+        x.grad = None
+        y = fn(x)
+        (y * torch.linspace(-1, 1, y.shape[1])).sum().backward()
+        outs.append(y.detach())
+        grads.append([x.grad.clone()] + [p.grad.clone() for p in conv.parameters()])
+    torch.testing.assert_close(outs[1], outs[0], atol=1e-6, rtol=1e-6)
+    for a, b in zip(*grads):
+        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-6)
+    assert not any(k.startswith("band") for k in conv.state_dict())   # checkpoints hold the Conv1d weights
+
+
+@pytest.mark.parametrize("arch", dmap.ENCODER_ARCHS)
+def test_the_bf16_encoder_is_within_one_percent_of_fp32(arch):
+    torch.manual_seed(0)
+    fp32, _ = dmap.build_nets(arch, "hopper")
+    bf16, _ = dmap.build_nets(arch, "hopper", precision="bf16")
+    bf16.load_state_dict(fp32.state_dict())
+    obs = obs_batch("hopper", b=64)
+    with torch.no_grad():
+        a, b = fp32(obs)[0], bf16(obs)[0]
+    assert b.dtype == torch.float32 and 0 < (b - a).norm() / a.norm() < 0.01
+    mean, _, _ = bf16(obs)
+    mean.sum().backward()                                # fp32 master weights get fp32 gradients
+    assert all(p.grad.dtype == torch.float32 for p in bf16.parameters() if p.grad is not None)
+
+
 def test_huber_loss_and_priorities_are_rllibs():
     """Hand-computed: twin TDs (0.5, -3) and (2, 0.25) -> Huber 0.125, 2.5 | 1.5, 0.03125."""
     sac = dmap.SAC("simple", "hopper")
@@ -744,6 +777,28 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
         smoke_cfg(critic_loss="l1")
     rows = (d / "curve.csv").read_text().splitlines()
     assert "train_speed" in rows[0].split(",")
+
+
+def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_path, monkeypatch):
+    cfg = dmap.train_config("hopper", "dmap", 0.1, 0, "smoke", precision="bf16")
+    lines = []
+    d = dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert "precision bf16" in lines[0] and dmap.load_policy(d)[0].precision == "bf16"
+    with pytest.raises(dmap.DmapError, match=r"precision: stored 'bf16' != asked 'fp32'"):
+        dmap.train(dmap.train_config("hopper", "dmap", 0.1, 0, "smoke", precision="fp32"), tmp_path,
+                   progress=False, log=lambda *_: None)
+    monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
+    cfg = dmap.train_config("hopper", "tcn", 0.1, 0, "smoke")
+    assert cfg["precision"] == "fp32"
+    lines = []
+    dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert "precision fp32 (this cpu has no native bf16" in lines[0]
+    assert dmap.train_config("hopper", "oracle", 0.1, 0, "smoke")["precision"] == "fp32"
+
+
+def test_threads_default_to_one_per_process():
+    assert dmap.DEFAULT_THREADS == 1
+    assert re.search(r"--threads INTEGER +Torch threads.\s+\[default: 1\]", run_cli("train", "--help").stdout)
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch):
