@@ -542,12 +542,19 @@ def make_env(env_name, sigma=0.1, history=True, max_episode_steps=MAX_EPISODE_ST
 
 # --- Fixed test sets ---------------------------------------------------------------------------
 
+def current_umask():
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
 def write_atomic(path, data):
     """Write bytes or text to path via a temp file + rename: a crash leaves the old file or none."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.chmod(tmp, 0o666 & ~current_umask())   # mkstemp makes 0600; a plain open would honour the umask
         with os.fdopen(fd, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
@@ -1310,9 +1317,15 @@ ENV_WORKER_START = "fork"
 
 
 def _worker_env(env_name, sigma, max_episode_steps):
-    """Runs in each worker process: Ctrl-C reaches only the trainer, which checkpoints and stops us."""
+    """Runs in each worker process. Ctrl-C or SIGTERM to the process group reaches only the trainer,
+    which checkpoints and closes us; if the trainer dies (SIGKILL), Linux kills us with it, at
+    once and silently, instead of our failing on its broken pipe."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if sys.platform == "linux":
+        import ctypes
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
     return make_env(env_name, sigma, max_episode_steps=max_episode_steps)
 
 
@@ -1360,9 +1373,14 @@ class Rollout:
 
 # --- One training run -------------------------------------------------------------------------
 
+def flag(name):
+    """The command-line spelling of a config key, for error messages: env_steps -> --env-steps."""
+    return "--" + name.replace("_", "-")
+
+
 def check_positive(name, value, integer=True):
     if value is None or value <= 0 or (integer and int(value) != value):
-        raise DmapError(f"{name} must be a positive {'integer' if integer else 'number'}, got {value}")
+        raise DmapError(f"{flag(name)} must be a positive {'integer' if integer else 'number'}, got {value}")
     return value
 
 
@@ -1391,7 +1409,10 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
     for key in ("utd", "lr", "tau"):
         check_positive(key, cfg[key], integer=False)
     if cfg["learning_starts"] < 0:
-        raise DmapError(f"learning_starts must be >= 0, got {cfg['learning_starts']}")
+        raise DmapError(f"--learning-starts must be >= 0, got {cfg['learning_starts']}")
+    if cfg["env_steps"] % cfg["num_envs"]:
+        raise DmapError(f"--env-steps {cfg['env_steps']} must be a multiple of --num-envs {cfg['num_envs']} "
+                        "(each step advances every env worker)")
     for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS}).items():
         if key in cfg:
             check_choice(key, cfg[key], allowed)
@@ -1432,7 +1453,8 @@ def cell_status(d, cfg):
     for name, stored in (("config.json", d / "config.json"), ("checkpoint.pt", d / "checkpoint.pt")):
         if not stored.exists():
             continue
-        old = json.loads(stored.read_text()) if name == "config.json" else _torch_load(stored)["config"]
+        old = read_json(stored, "retrain the cell with --force") if name == "config.json" \
+            else _torch_load(stored)["config"]
         diff = config_diff(old, cfg)
         if diff:
             shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {cfg.get(k)!r}" for k in diff)
@@ -1457,16 +1479,29 @@ def _env_seed(seed, step):
 
 
 class Interrupted(Exception):
-    """SIGINT/SIGTERM reached the trainer: the checkpoint was written; rerun to resume."""
+    """SIGINT/SIGTERM reached the trainer: the checkpoint was written; rerun to resume. The CLI
+    exits 128 + signum (130 for Ctrl-C, 143 for SIGTERM)."""
+
+    def __init__(self, message, signum=signal.SIGINT):
+        super().__init__(message, int(signum))
+        self.signum = int(signum)
+
+    def __str__(self):
+        return self.args[0]
 
 
 @contextlib.contextmanager
 def _stop_signals():
-    """Turn SIGINT/SIGTERM into a flag the loop reads between steps (a checkpoint, then exit)."""
-    flag = {"signal": None}
+    """Turn SIGINT/SIGTERM into a flag the loop reads between steps (a checkpoint, then exit),
+    passed on to the processes in flag["workers"] (a grid's pool: a terminal's Ctrl-C reaches
+    them too, a SIGTERM to the driver alone would not)."""
+    flag = {"signal": None, "workers": []}
 
     def handler(signum, frame):
         flag["signal"] = signum
+        for pid in flag["workers"]:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signum)
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield flag
@@ -1555,14 +1590,21 @@ def _progress(enabled, length, label):
 def cell_lock(d, log=print):
     """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
     import fcntl
+    new = not d.exists()
     d.mkdir(parents=True, exist_ok=True)
-    with open(d / ".lock", "w") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            log(f"{d}: another process is training this cell, waiting for it")
-            fcntl.flock(f, fcntl.LOCK_EX)
-        yield
+    try:
+        with open(d / ".lock", "w") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                log(f"{d}: another process is training this cell, waiting for it")
+                fcntl.flock(f, fcntl.LOCK_EX)
+            yield
+    finally:
+        if new and [p.name for p in d.iterdir()] == [".lock"]:   # refused before it began: leave no trace
+            (d / ".lock").unlink()
+            with contextlib.suppress(OSError):
+                d.rmdir()
 
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
@@ -1665,8 +1707,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                 run["recent"] = (run["recent"] + finished)[-10:]
                 run["wall_s"] += time.perf_counter() - t0
                 rate = (run["step"] - step_start) / (time.perf_counter() - t_start)
-                last = run["recent"][-1] if run["recent"] else (float("nan"),) * 2
-                status = f"{rate:.0f} steps/s, return {last[0]:.0f}, {last[1]:.2f} m/s"
+                status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
+                    *run["recent"][-1]) if run["recent"] else "no episode finished yet")
                 if crossed(run["step"], cfg["log_every"]) or run["step"] >= cfg["env_steps"]:
                     log_row()
                     if progress and bar is None:
@@ -1676,7 +1718,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                 if stop["signal"] is not None:
                     save_checkpoint()
                     raise Interrupted(f"{label}: stopped by signal {stop['signal']} at env step {run['step']}; "
-                                      f"checkpoint written, rerun the same command to resume")
+                                      f"checkpoint written, rerun the same command to resume", stop["signal"])
                 if crossed(run["step"], cfg["checkpoint_every"]):
                     save_checkpoint()
     finally:
@@ -1733,7 +1775,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
 
     def stopped(signum):
         return Interrupted(f"{d}: stopped by signal {signum} in RMA round {run['round'] + 1}; checkpoint "
-                           f"written, rerun the same command to resume")
+                           f"written, rerun the same command to resume", signum)
     try:
         with _stop_signals() as stop:
             while run["round"] < cfg["rma_rounds"]:
@@ -1799,12 +1841,20 @@ def finish_cell(d, cfg, actor, run, device, threads, **extra):
     write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
 
 
+def read_json(path, fix):
+    """A JSON file of ours; a truncated or edited one is one clear error that says `fix`."""
+    try:
+        return json.loads(Path(path).read_text())
+    except ValueError as e:
+        raise DmapError(f"{path} is corrupt ({e}): {fix}") from None
+
+
 def check_policy_file(d):
     """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps)."""
+    meta = read_json(d / "meta.json", "retrain the cell with --force")
     try:
-        meta = json.loads((d / "meta.json").read_text())
         ok = hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() == meta["policy_sha256"]
-    except (OSError, ValueError, KeyError, TypeError):
+    except (OSError, KeyError, TypeError):
         ok = False
     if not ok:
         raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
@@ -2037,14 +2087,26 @@ def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: 
     evaluate_cell(root, env_name, arch, sigma, seed, n_bodies=n_bodies, log=log)
 
 
+def _raise_interrupted(signum, frame):
+    raise Interrupted(f"stopped by signal {signum}", signum)
+
+
 def _fill_cell_task(args):
-    """Pool worker: one cell; its error comes back as text, so the other cells go on."""
+    """Pool worker: one cell; its error comes back as text, so the other cells go on. A signal
+    (training checkpoints first) comes back as Interrupted, which stops the grid."""
     torch.set_num_threads(1)
+    previous = signal.signal(signal.SIGTERM, _raise_interrupted)   # training installs its own
     try:
         fill_cell(*args)
         return None
+    except KeyboardInterrupt:
+        raise Interrupted(f"{cell_label(args[1])}: stopped by signal {signal.SIGINT}", signal.SIGINT) from None
+    except Interrupted:
+        raise
     except Exception as e:  # noqa: BLE001  (any failure of one cell is reported with its key)
         return f"{type(e).__name__}: {e}"
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def cell_label(cell):
@@ -2052,17 +2114,34 @@ def cell_label(cell):
     return f"{env_name}/{arch}/sigma{sigma}/seed{seed}"
 
 
-def _local_map(tasks, jobs):
-    """(task, error) as cells finish, in `jobs` spawned processes (in this one when jobs = 1)."""
+def _outcome(fn, *args):
+    """fn(*args): None or an error text; an Interrupted (a signal) is returned, not raised."""
+    try:
+        return fn(*args)
+    except Interrupted as e:
+        return e
+
+
+def _local_map(tasks, jobs, stop):
+    """(task, None | error text | Interrupted) as cells finish, in `jobs` forked processes (in this
+    one when jobs = 1). Once stop["signal"] is set no queued cell starts; stop["workers"] lists
+    the pool's processes, for the driver to pass a signal on."""
     if jobs == 1 or len(tasks) <= 1:
-        yield from ((t, _fill_cell_task(t)) for t in tasks)
+        for t in tasks:
+            if stop["signal"] is None:
+                yield t, _outcome(_fill_cell_task, t)
         return
     import concurrent.futures
     with _process_pool(min(jobs, len(tasks))) as pool:
         futures = {pool.submit(_fill_cell_task, t): t for t in tasks}
+        stop["workers"] = [p.pid for p in pool._processes.values()]
         try:
             for future in concurrent.futures.as_completed(futures):
-                yield futures[future], future.result()
+                if stop["signal"] is not None:
+                    for f in futures:
+                        f.cancel()
+                if not future.cancelled():
+                    yield futures[future], _outcome(future.result)
         finally:
             pool.shutdown(cancel_futures=True)
 
@@ -2076,14 +2155,21 @@ def _ray_cell(dmap_root, task):
     return _dmap._fill_cell_task(task)
 
 
-def _ray_map(tasks, cpus_per_cell):
-    """(task, error) as cells finish, one Ray task per cell; a killed worker is a failed cell."""
+def _ray_map(tasks, cpus_per_cell, stop):
+    """(task, error) as cells finish, one Ray task per cell; a killed worker is a failed cell.
+    Once stop["signal"] is set, the tasks not finished are cancelled."""
     import ray
     remote = ray.remote(num_cpus=cpus_per_cell, max_retries=0)(_ray_cell)
     refs = {remote.remote(str(ROOT), t): t for t in tasks}
     pending = list(refs)
     while pending:
-        ready, pending = ray.wait(pending, num_returns=1)
+        ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
+        if stop["signal"] is not None:
+            for ref in pending:
+                ray.cancel(ref)
+            return
+        if not ready:
+            continue
         try:
             error = ray.get(ready[0])
         except Exception as e:  # noqa: BLE001  (RayTaskError, WorkerCrashedError, ...)
@@ -2114,12 +2200,16 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
     later = ("rma", "dmap-ne")
     waves = [sorted((c for c in cells if (c[1] in later) == second), key=lambda c: -estimate_cpu_s(c, profile))
              for second in (False, True)]   # longest first: the last cells to finish are short
-    failed, done, total = {}, 0, len(cells)
-    with _progress(True, total, "cells") as bar:
+    failed, done, total, stopped = {}, 0, len(cells), []
+    with _stop_signals() as stop, _progress(True, total, "cells") as bar:
         for wave in waves:
             tasks = [(root, c, profile, n_bodies, train_missing) for c in wave]
-            outcomes = _ray_map(tasks, cpus_per_cell) if executor == "ray" else _local_map(tasks, jobs)
+            outcomes = _ray_map(tasks, cpus_per_cell, stop) if executor == "ray" else _local_map(tasks, jobs, stop)
             for task, error in outcomes:
+                if isinstance(error, Interrupted):
+                    stop["signal"] = stop["signal"] or error.signum
+                    stopped.append(task[1])
+                    continue
                 done += 1
                 if error is not None:
                     failed[task[1]] = error
@@ -2127,6 +2217,12 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
                     f"({done - len(failed)} done, {len(failed)} failed, {total - done} running or queued)")
                 if bar is not None:
                     bar.update(1)
+            if stop["signal"] is not None:
+                raise Interrupted(f"grid stopped by signal {stop['signal']}: {done - len(failed)} cells done, "
+                                  f"{len(stopped)} stopped mid-cell ({', '.join(map(cell_label, stopped)) or '-'}; training resumes "
+                                  f"from its checkpoint), "
+                                  f"{total - done - len(stopped)} not started; rerun the same command to resume",
+                                  stop["signal"])
     return failed
 
 
@@ -2321,6 +2417,7 @@ def render_table(table, fmt):
 # analyses that need new episodes (attention, UMAP, sweep, adaptation) run the trained policies.
 
 FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep", "adaptation", "bodies")
+NEEDS_ANT = ("limb_sweep",)   # the paper's single-limb sweep is of the Ant, whatever --envs says
 ARCH_COLORS = {"simple": "#7f7f7f", "oracle": "#1f77b4", "tcn": "#ff7f0e", "rma": "#9467bd", "dmap": "#2ca02c"}
 WINDOW = 30  # steps per speed average (paper §4.4)
 
@@ -2340,12 +2437,32 @@ def _plt():
 
 
 def save_figure(fig, out_dir, name):
-    """PNG (200 dpi) and PDF, each written atomically."""
+    """PNG (200 dpi) and PDF, each written atomically; no creation date, so a rebuild from the
+    same cells gives the same bytes (and leaves git clean)."""
     for ext in ("png", "pdf"):
         buffer = io.BytesIO()
-        fig.savefig(buffer, format=ext, bbox_inches="tight", dpi=200)
+        metadata = {"CreationDate": None} if ext == "pdf" else {"Software": None}
+        fig.savefig(buffer, format=ext, bbox_inches="tight", dpi=200, metadata=metadata)
         write_atomic(Path(out_dir) / f"{name}.{ext}", buffer.getvalue())
     _plt().close(fig)
+
+
+def legend(ax, **kw):
+    """A legend only where something is labelled (matplotlib warns on an empty one)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kw)
+
+
+def read_curve(path):
+    """curve.csv as a structured array; a truncated or edited file is one clear error."""
+    try:
+        curve = np.genfromtxt(path, delimiter=",", names=True, invalid_raise=True)
+        if curve.dtype.names is None or "env_step" not in curve.dtype.names:
+            raise ValueError("no env_step column")
+        return np.atleast_1d(curve)
+    except (OSError, ValueError) as e:
+        raise DmapError(f"{path} is corrupt ({str(e).splitlines()[0]}): it is rewritten by training; retrain "
+                        "the cell with --force, or restore it from git") from None
 
 
 def _trained(ctx, env_name, arch, sigma):
@@ -2367,37 +2484,43 @@ def _require(missing, what):
         raise MissingCells(f"{what}: missing {shown} (python dmap.py reproduce --train ... fills them)")
 
 
-def _per_body(ctx, env_name, arch, sigma, test_sigma, missing):
-    """Per-body mean return over the asked seeds (None if any seed is missing)."""
-    res = cell_results(ctx["root"], env_name, arch, sigma, ctx["seeds"], test_sigma, ctx["n_bodies"], ctx["profile"])
+def _per_body(ctx, env_name, arch, sigma, test_sigma, missing, field="returns"):
+    """Per-body mean return (or speed, ...) over the asked seeds (None if any seed is missing)."""
+    res = cell_results(ctx["root"], env_name, arch, sigma, ctx["seeds"], test_sigma, ctx["n_bodies"], ctx["profile"],
+                       field)
     lost = [cell_label((env_name, arch, sigma, k)) + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
     missing += lost
     return None if lost else np.mean(list(res.values()), axis=0)
 
 
 def fig_curves(ctx):
-    """Training return (mean of the last 10 episodes) vs env steps, mean ± SEM over seeds."""
+    """Training return and forward speed (means of the last 10 episodes) vs env steps, mean ± SEM
+    over seeds: a return near 1000 with a speed near 0 is a policy that learned to stand."""
     plt, pairs = _plt(), [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
-    groups = (("simple", "oracle"), ("oracle", "tcn", "dmap"))
-    fig, axes = plt.subplots(len(pairs), 2, figsize=(7, 2.2 * len(pairs)), squeeze=False)
+    panels = ((("simple", "oracle"), "train_return"), (("oracle", "tcn", "dmap"), "train_return"),
+              (("simple", "oracle", "tcn", "dmap"), "train_speed"))
+    fig, axes = plt.subplots(len(pairs), 3, figsize=(10.5, 2.2 * len(pairs)), squeeze=False)
     missing = []
     for row, (e, sigma) in enumerate(pairs):
-        for col, archs in enumerate(groups):
+        for col, (archs, column) in enumerate(panels):
             ax = axes[row, col]
             for arch in archs:
                 cells, lost = _trained(ctx, e, arch, sigma)
-                missing += lost
+                missing += lost if col < 2 else []
                 if lost:
                     continue
-                curves = [np.genfromtxt(d / "curve.csv", delimiter=",", names=True) for d in cells.values()]
+                curves = [read_curve(d / "curve.csv") for d in cells.values()]
+                if any(column not in c.dtype.names for c in curves):   # trained before speeds were kept
+                    continue
                 n = min(len(c) for c in curves)
-                y = np.array([c["train_return"][:n] for c in curves])
+                y = np.array([c[column][:n] for c in curves])
                 x, mean = curves[0]["env_step"][:n], np.nanmean(y, 0)
                 sem = np.nanstd(y, 0, ddof=1) / np.sqrt(len(y)) if len(y) > 1 else np.zeros_like(mean)
                 ax.plot(x, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], lw=1.2)
                 ax.fill_between(x, mean - sem, mean + sem, color=ARCH_COLORS[arch], alpha=0.25, lw=0)
-            ax.set(title=f"{ENV_LABELS[e]}, σ = {sigma}", xlabel="env steps", ylabel="training return")
-            ax.legend(loc="upper left")
+            ax.set(title=f"{ENV_LABELS[e]}, σ = {sigma}", xlabel="env steps",
+                   ylabel="training return" if column == "train_return" else "forward speed (m/s)")
+            legend(ax, loc="upper left")
     _require(missing, "learning curves")
     fig.suptitle(f"Learning curves, mean ± SEM over {len(ctx['seeds'])} seed(s), profile {ctx['profile']}")
     return fig
@@ -2419,45 +2542,56 @@ def fit_sigmoid(x, y):
         return None
 
 
-def _env_sigma_panels(ctx):
-    """One row of panels, one per (env, training sigma): (figure, [(axes, (env, sigma))])."""
+def _env_sigma_panels(ctx, rows=1):
+    """Rows of panels, a column per (env, training sigma): (figure, [(axes column, (env, sigma))])."""
     pairs = [(e, s) for e in ctx["envs"] for s in ctx["sigmas"]]
-    fig, axes = _plt().subplots(1, len(pairs), figsize=(3.2 * len(pairs), 2.6), squeeze=False)
-    return fig, list(zip(axes[0], pairs))
+    fig, axes = _plt().subplots(rows, len(pairs), figsize=(3.2 * len(pairs), 2.6 * rows), squeeze=False)
+    return fig, [(axes[:, i] if rows > 1 else axes[0, i], pair) for i, pair in enumerate(pairs)]
 
 
 def fig_intensity(ctx):
-    """Return vs ||p|| of every IID and OOD test body (a point per body, mean over seeds)."""
-    fig, panels = _env_sigma_panels(ctx)
+    """Return (top) and forward speed (bottom) vs ||p|| of every IID and OOD test body (a point
+    per body, mean over seeds; returns with a sigmoid fit). Eval files without speeds leave the
+    bottom row empty."""
+    fig, panels = _env_sigma_panels(ctx, rows=2)
     missing = []
-    for ax, (e, sigma) in panels:
+    for (ax, ax_speed), (e, sigma) in panels:
         for arch in ("oracle", "tcn", "dmap"):
-            xs, ys = [], []
-            for test_sigma in SIGMAS_TEST:
-                r = _per_body(ctx, e, arch, sigma, test_sigma, missing)
-                if r is not None:
-                    xs.append(np.linalg.norm(load_testset(e, test_sigma)[0][:len(r)], axis=1))
-                    ys.append(r)
-            if len(xs) < len(SIGMAS_TEST):
-                continue
-            x, y = np.concatenate(xs), np.concatenate(ys)
-            ax.scatter(x, y, s=4, alpha=0.4, color=ARCH_COLORS[arch], lw=0)
-            params = fit_sigmoid(x, y)
-            if params is not None:
-                grid = np.linspace(x.min(), x.max(), 200)
-                ax.plot(grid, sigmoid(grid, *params), color=ARCH_COLORS[arch], label=ARCH_LABELS[arch])
-        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}", xlabel="perturbation ||p||", ylabel="return")
-        ax.legend()
+            for axis, field in ((ax, "returns"), (ax_speed, "speeds")):
+                xs, ys = [], []
+                for test_sigma in SIGMAS_TEST:
+                    r = _per_body(ctx, e, arch, sigma, test_sigma, missing if field == "returns" else [], field)
+                    if r is not None:
+                        xs.append(np.linalg.norm(load_testset(e, test_sigma)[0][:len(r)], axis=1))
+                        ys.append(r)
+                if len(xs) < len(SIGMAS_TEST):
+                    continue
+                x, y = np.concatenate(xs), np.concatenate(ys)
+                axis.scatter(x, y, s=4, alpha=0.4, color=ARCH_COLORS[arch], lw=0,
+                             label=ARCH_LABELS[arch] if field == "speeds" else None)
+                params = fit_sigmoid(x, y) if field == "returns" else None
+                if params is not None:
+                    grid = np.linspace(x.min(), x.max(), 200)
+                    axis.plot(grid, sigmoid(grid, *params), color=ARCH_COLORS[arch], label=ARCH_LABELS[arch])
+        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}", ylabel="return")
+        ax_speed.set(xlabel="perturbation ||p||", ylabel="forward speed (m/s)")
+        ax_speed.axhline(STANDING_SPEED, color="k", lw=0.6, ls=":")
+        legend(ax)
+        legend(ax_speed)
     _require(missing, "reward vs perturbation intensity")
     return fig
 
 
+NORMALISED_CLIP = (0.0, 3.0)   # a body where Oracle scores ~0 would otherwise give a ratio of +-100
+
+
 def fig_normalised(ctx):
-    """Per-body return / Oracle's return, DMAP and TCN, IID (test σ = train σ) and OOD."""
+    """Per-body return / Oracle's return, DMAP and TCN, IID (test σ = train σ) and OOD; ratios
+    are clipped to NORMALISED_CLIP and the panel says how many were."""
     fig, panels = _env_sigma_panels(ctx)
     missing = []
     for ax, (e, sigma) in panels:
-        data, labels = [], []
+        data, labels, clipped, n = [], [], 0, 0
         for split in ("IID", "OOD"):
             tests = [sigma] if split == "IID" else [t for t in SIGMAS_TEST if t != sigma]
             for arch in ("dmap", "tcn"):
@@ -2467,7 +2601,9 @@ def fig_normalised(ctx):
                     if r is not None and oracle is not None:
                         ratios.append(r / np.where(np.abs(oracle) < 1e-6, np.nan, oracle))
                 if len(ratios) == len(tests):
-                    data.append(np.concatenate(ratios)[np.isfinite(np.concatenate(ratios))])
+                    ratio = np.concatenate(ratios)[np.isfinite(np.concatenate(ratios))]
+                    clipped, n = clipped + int(((ratio < NORMALISED_CLIP[0]) | (ratio > NORMALISED_CLIP[1])).sum()), n + len(ratio)
+                    data.append(np.clip(ratio, *NORMALISED_CLIP))
                     labels.append(f"{ARCH_LABELS[arch]}\n{split}")
         if data:
             parts = ax.violinplot(data, showmedians=True)
@@ -2475,7 +2611,8 @@ def fig_normalised(ctx):
                 body.set_color(ARCH_COLORS["dmap" if label.startswith("DMAP") else "tcn"])
             ax.set_xticks(range(1, len(labels) + 1), labels)
         ax.axhline(1.0, color="k", lw=0.6, ls="--")
-        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}", ylabel="return / Oracle return")
+        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}\n({clipped} of {n} ratios clipped to "
+                     f"[{NORMALISED_CLIP[0]:g}, {NORMALISED_CLIP[1]:g}])", ylabel="return / Oracle return")
     _require(missing, "Oracle-normalised rewards")
     return fig
 
@@ -2593,7 +2730,7 @@ def fig_umap(ctx):
             ax.plot(*points[start:start + len(s)].T, lw=0.8, label=f"body {i}: mean Q = {q:.3g}")
             start += len(s)
         ax.set(title=f"{title}, {method}", xticks=[], yticks=[])
-        ax.legend(fontsize=6)
+        legend(ax, fontsize=6)
     q = np.array([[tangling(tr["x"]).mean(), tangling(tr["K"].reshape(len(tr["K"]), -1)).mean()]
                   for tr in traces if len(tr["x"]) > 2])
     axes[2].scatter(*q.T, s=8, color=ARCH_COLORS["dmap"])
@@ -2624,7 +2761,7 @@ def fig_limb_sweep(ctx):
         sem = returns[:, i].std(0, ddof=1) / np.sqrt(len(actors)) if len(actors) > 1 else 0 * mean
         ax.errorbar(100 * fractions, mean, yerr=sem, marker="o", ms=3, capsize=2, label=leg.replace("_length", ""))
     ax.set(xlabel="leg shortened by (%)", ylabel="DMAP return", title=f"Ant, DMAP trained at σ = {sigma}")
-    ax.legend()
+    legend(ax)
     return fig
 
 
@@ -2659,7 +2796,7 @@ def fig_adaptation(ctx):
     axes[0].set(title=f"{ENV_LABELS[e]}: from rest, unseen body", xlabel="step", ylabel="COM speed (m/s)")
     axes[1].axvline(steps // 2, color="k", lw=0.6, ls="--")
     axes[1].set(title="body switched mid-episode (set_morphology)", xlabel="step")
-    axes[0].legend()
+    legend(axes[0])
     return fig
 
 
@@ -2915,16 +3052,22 @@ class Cli(click.Group):
             raise click.ClickException(str(e)) from None
         except Interrupted as e:
             click.echo(str(e), err=True)
-            ctx.exit(130)
+            ctx.exit(128 + e.signum)
+        except OSError as e:   # a read-only or full disk, a missing mount: what and where, not a traceback
+            where = f"{e.filename}: " if e.filename else ""
+            raise click.ClickException(f"{where}{e.strerror or e} (check that the directory is writable, or "
+                                       "point --artifacts / --out elsewhere)") from None
 
 
 def _list(text, cast, allowed=None, what="value"):
     items = [x.strip() for x in text.split(",") if x.strip()]
     out = []
     for x in items:
-        if cast is int and "-" in x:
-            lo, hi = x.split("-", 1)
-            out += list(range(int(lo), int(hi) + 1))
+        if cast is int:
+            bounds = x.split("-")
+            if not (len(bounds) <= 2 and all(b.isdigit() for b in bounds)) or int(bounds[0]) > int(bounds[-1]):
+                raise DmapError(f"bad {what} {x!r}: give non-negative integers, a range like 0-4 or a list like 0,1,2")
+            out += list(range(int(bounds[0]), int(bounds[-1]) + 1))
             continue
         try:
             v = cast(x)
@@ -3067,9 +3210,10 @@ def ablate(**kw):
 @click.option("--format", "formats", default="md,tex,csv", show_default=True)
 @click.option("--tables", default=",".join(TABLES), show_default=True)
 @click.option("--compare-paper", is_flag=True, help="Print the paper's mean ± SEM beside each cell.")
+@click.option("--out", type=click.Path(file_okay=False), help="Where the table files go. Default: <artifacts>/tables.")
 @ARTIFACTS_OPTION
 def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor, address, cpus_per_cell,
-              n_bodies, formats, tables, compare_paper, artifacts):
+              n_bodies, formats, tables, compare_paper, out, artifacts):
     """Rebuild every paper table from the cached cells; --train fills the missing ones first.
 
     Example: python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2 --train --jobs 2
@@ -3081,6 +3225,9 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
     formats = _list(formats, str, FORMATS, "format")
     labels = _list(tables, str, TABLES, "table")
     check_positive("jobs", jobs)
+    if not Path(artifacts).is_dir() and not train_missing:
+        raise DmapError(f"--artifacts {artifacts} does not exist: give the directory of the cached cells "
+                        "(or add --train to create it and train into it)")
     cells = [(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
     state = {c: cell_state(artifacts, c, profile, n_bodies) for c in cells}
     counts = {s: sum(v == s for v in state.values()) for s in ("evaluated", "trained", "missing")}
@@ -3096,16 +3243,21 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
         artifacts = str(Path(artifacts).resolve())   # the path every node sees
     failed = run_grid(artifacts, todo, profile, n_bodies, jobs, train_missing, log=click.echo, executor=executor,
                       cpus_per_cell=cpus_per_cell) if todo else {}
-    out = Path(artifacts) / "tables"
+    out, unwritable = Path(out) if out else Path(artifacts) / "tables", None
     for label in labels:
         table = build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies, compare_paper)
         for fmt in formats:
-            write_atomic(out / f"{label.split(':')[1]}.{fmt}", render_table(table, fmt))
+            if unwritable is None:
+                try:
+                    write_atomic(out / f"{label.split(':')[1]}.{fmt}", render_table(table, fmt))
+                except OSError as e:   # read-only artifacts (a shared or mounted copy): print only
+                    unwritable = e.strerror or str(e)
         click.echo("\n" + render_table(table, "md"))
     if missing and not train_missing:
         click.echo(f"{len(missing)} cells are missing (shown as {MISSING}), about {cpu_h:.1f} CPU-hours. To fill "
                    f"them: python dmap.py reproduce --train --jobs N (same options)")
-    click.echo(f"tables written to {out}")
+    click.echo(f"tables written to {out}" if unwritable is None else
+               f"note: tables printed only, {out} is not writable ({unwritable}); --out DIR writes them elsewhere")
     if failed:
         for cell, error in failed.items():
             click.echo(f"failed: {cell_label(cell)}: {error}", err=True)
@@ -3125,8 +3277,9 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
               show_default=True, help="Episode length of the analyses that run the policies.")
 @click.option("--sweep-points", type=click.IntRange(2, 21), default=6, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), help="Default: <artifacts>/figures.")
+@click.option("--strict", is_flag=True, help="Fail when a figure that needs Ant cells (limb_sweep) cannot be built.")
 @ARTIFACTS_OPTION
-def figures(which, profile, envs, sigmas, seeds, n_bodies, episode_steps, sweep_points, out, artifacts):
+def figures(which, profile, envs, sigmas, seeds, n_bodies, episode_steps, sweep_points, out, strict, artifacts):
     """Build the paper's figures (PNG + PDF) from the cached cells; lists what is missing.
 
     Example: python dmap.py figures --envs hopper --sigmas 0.3 --seeds 0-2 --which curves,attention
@@ -3136,14 +3289,19 @@ def figures(which, profile, envs, sigmas, seeds, n_bodies, episode_steps, sweep_
            "n_bodies": n_bodies, "episode_steps": episode_steps, "sweep_points": sweep_points}
     out = Path(out or Path(artifacts) / "figures")
     torch.set_num_threads(1)
-    failed = []
-    for name in _list(which, str, FIGURES, "figure"):
+    failed, names = [], _list(which, str, FIGURES, "figure")
+    for i, name in enumerate(names, 1):
+        t0 = time.perf_counter()
+        click.echo(f"[{i}/{len(names)}] {name}: building ...")
         try:
             save_figure(FIGURE_FUNCS[name](ctx), out, name)
-            click.echo(f"{name}: wrote {out / name}.png and .pdf")
+            click.echo(f"[{i}/{len(names)}] {name}: wrote {out / name}.png and .pdf ({time.perf_counter() - t0:.0f} s)")
         except MissingCells as e:
+            if name in NEEDS_ANT and not strict:
+                click.echo(f"[{i}/{len(names)}] {name}: skipped, it needs Ant cells: {e} (--strict makes this an error)")
+                continue
             failed.append(name)
-            click.echo(f"{name}: not built, {e}", err=True)
+            click.echo(f"[{i}/{len(names)}] {name}: not built, {e}", err=True)
     if failed:
         raise DmapError(f"{len(failed)} figure(s) not built ({', '.join(failed)}): their cells are missing")
 
