@@ -1,10 +1,10 @@
 # Reviewer image: the pinned requirements (CPU torch) and the repository, run as a non-root user.
 #   docker build -t dmap .
-#   docker run --rm dmap            # prints the hopper σ=0.3 tables from the committed artifacts
+#   docker run --rm dmap            # prints the Hopper σ=0.3 tables from the committed artifacts
 # Train into the host's artifacts (README, "Docker"):
 #   docker run --rm --user "$(id -u):$(id -g)" -v "$PWD/artifacts:/home/dmap/app/artifacts" dmap \
 #     python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2 --train --jobs 2
-# The base is an exact Python patch release: the one the pins were made with (3.11.7).
+# The base is an exact Python patch release, the one the pins were made with (3.11.7).
 FROM python:3.11.7-slim-bookworm
 
 # PYTHONUNBUFFERED: Python's output is not held back behind PyBullet's C-level prints
@@ -15,18 +15,26 @@ ENV PYTHONUNBUFFERED=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     MPLCONFIGDIR=/tmp/matplotlib
 
-RUN useradd --create-home --uid 1000 --user-group --shell /bin/bash dmap \
+RUN groupadd --gid 1000 dmap \
+ && useradd --create-home --uid 1000 --gid 1000 --shell /bin/bash dmap \
  && install -d -o dmap -g dmap /home/dmap/app
 WORKDIR /home/dmap/app
 
-# The install line is README's "Install" line, verbatim (CPU torch from the extra index,
-# transitive pins from the lock). Installed as root into the image's Python; run as dmap.
+# pybullet 3.2.7 has a wheel for x86_64 only: elsewhere (arm64) pip builds it and needs g++.
+# hadolint ignore=DL3008
+RUN if [ "$(dpkg --print-architecture)" != amd64 ]; then \
+      apt-get update && apt-get install -y --no-install-recommends g++ && rm -rf /var/lib/apt/lists/*; \
+    fi
+
+# README's "Install" line, verbatim: CPU torch from the extra index, transitive pins from the
+# lock. Installed as root into the image's Python; the image runs as dmap.
 COPY requirements.txt requirements-lock.txt ./
 RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.txt -c requirements-lock.txt
 
-# The repository, artifacts included (see .dockerignore), owned by dmap so that reproduce can
-# write artifacts/tables and train new cells.
+# The repository, committed artifacts included (see .dockerignore), owned by dmap so that
+# reproduce --train can add cells; then run as dmap (uid 1000). The default command writes its
+# table files to /tmp/tables, so it needs no write access to the tree.
 COPY --chown=dmap:dmap . .
-USER dmap
+USER 1000:1000
 
-CMD ["python", "dmap.py", "reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0-2"]
+CMD ["python", "dmap.py", "reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0-2", "--out", "/tmp/tables"]

@@ -1590,7 +1590,7 @@ def _progress(enabled, length, label):
 def cell_lock(d, log=print):
     """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
     import fcntl
-    new = not d.exists()
+    created = [p for p in (d, *d.parents) if not p.exists()]   # what a refused run must not leave behind
     d.mkdir(parents=True, exist_ok=True)
     try:
         with open(d / ".lock", "w") as f:
@@ -1601,10 +1601,11 @@ def cell_lock(d, log=print):
                 fcntl.flock(f, fcntl.LOCK_EX)
             yield
     finally:
-        if new and [p.name for p in d.iterdir()] == [".lock"]:   # refused before it began: leave no trace
+        if created and [p.name for p in d.iterdir()] == [".lock"]:   # refused before it began: no trace
             (d / ".lock").unlink()
-            with contextlib.suppress(OSError):
-                d.rmdir()
+            with contextlib.suppress(OSError):   # another run may have begun in a parent meanwhile
+                for p in created:
+                    p.rmdir()
 
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):

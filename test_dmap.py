@@ -10,6 +10,8 @@ import subprocess
 import sys
 import time
 
+from pathlib import Path
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -825,7 +827,8 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
                           (["--env", "hopper", "--arch", "dmap-ne"], "ablate"),
                           (["--env", "mouse", "--arch", "simple"], "unknown env"),
                           (["--env", "hopper", "--arch", "simple", "--sigma", "1.0"], "sigma"),
-                          (["--env", "hopper", "--arch", "simple", "--env-steps", "0"], "env_steps"),
+                          (["--env", "hopper", "--arch", "simple", "--env-steps", "0"], "--env-steps"),
+                          (["--env", "hopper", "--arch", "simple", "--env-steps", "1"], "multiple of --num-envs"),
                           (["--env", "hopper", "--arch", "simple", "--utd", "-1"], "utd")):
         out = run_cli(*base, *args)
         assert out.returncode != 0 and "Traceback" not in out.stderr, args
@@ -993,6 +996,36 @@ TINY = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simpl
         "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance", "--train"]
 
 
+def _process_group(pgid):
+    return [p for p in os.listdir("/proc") if p.isdigit() and os.path.exists(f"/proc/{p}/stat")
+            and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[2] == str(pgid)]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_stops_the_whole_grid_and_a_rerun_resumes(tmp_path, signum):
+    """Ctrl-C reaches the whole process group; SIGTERM only the driver, which passes it on."""
+    args = [sys.executable, dmap.__file__, *TINY[:-1], "--archs", "simple,oracle,tcn", "--jobs", "2", "--train",
+            "--artifacts", str(tmp_path)]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("hopper/*/sigma0.3/seed*/.lock")) and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)
+    if signum == signal.SIGINT:
+        os.killpg(p.pid, signum)
+    else:
+        p.send_signal(signum)
+    stdout, stderr = p.communicate(timeout=120)
+    assert p.returncode == 128 + signum, (stdout, stderr)
+    assert "grid stopped by signal" in stderr and "rerun the same command to resume" in stderr
+    assert "Traceback" not in stderr + stdout
+    time.sleep(0.5)
+    assert _process_group(p.pid) == []                               # no worker left behind
+    rerun = run_cli(*TINY[:-1], "--archs", "simple,oracle,tcn", "--train", "--artifacts", str(tmp_path))
+    assert rerun.returncode == 0, rerun.stderr
+    assert len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/meta.json"))) == 6
+
+
 def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
     pytest.importorskip("ray")
     local = run_cli(*TINY, "--artifacts", str(tmp_path / "local"))
@@ -1053,6 +1086,61 @@ def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
         out = run_cli(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run_cli(*args)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert out.stderr.strip().startswith("Error:") and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_bad_files_and_flags_are_one_error_line(tmp_path):
+    def fails(*args, message):
+        out = run_cli(*args)
+        assert out.returncode != 0 and "Traceback" not in out.stderr, (args, out.stderr)
+        lines = out.stderr.strip().splitlines()
+        assert len(lines) == 1 and lines[0].startswith("Error:") and message in lines[0], (args, out.stderr)
+    for seeds in ("-1", "0-", "1-3-5", "2-1", "a"):
+        fails("reproduce", f"--seeds={seeds}", "--artifacts", str(tmp_path), message="bad seed")
+    fails("reproduce", "--artifacts", str(tmp_path / "mistyped"), message="does not exist")
+    assert not (tmp_path / "mistyped").exists()
+    smoke = ["train", "--env", "hopper", "--arch", "simple", "--sigma", "0.3", "--profile", "smoke",
+             "--artifacts", str(tmp_path)]
+    fails(*smoke, "--device", "cuda", message="--device cuda") if not torch.cuda.is_available() else None
+    assert list(tmp_path.iterdir()) == []                              # a refused run leaves no directory
+    assert run_cli(*smoke).returncode == 0
+    d = tmp_path / "hopper" / "simple" / "sigma0.3" / "seed0"
+    (d / "curve.csv").write_text("env_step,train_return\n1,2,3,4\nx")
+    fails("figures", "--which", "curves", "--profile", "smoke", "--seeds", "0", "--out", str(tmp_path / "f"),
+          "--artifacts", str(tmp_path), message="curve.csv is corrupt")
+    (d / "meta.json").write_text((d / "meta.json").read_text()[:40])
+    fails(*smoke, message="meta.json is corrupt")
+    (d / "config.json").write_text("{")
+    fails(*smoke, message="config.json is corrupt")
+
+
+def test_files_keep_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        dmap.write_atomic(tmp_path / "a.json", "{}")
+        assert (tmp_path / "a.json").stat().st_mode & 0o777 == 0o640
+    finally:
+        os.umask(old)
+    dmap.write_atomic(tmp_path / "b.json", "{}")
+    assert (tmp_path / "b.json").stat().st_mode & 0o777 == 0o666 & ~old
+
+
+def test_read_only_artifacts_still_print_the_tables(tmp_path, monkeypatch):
+    from click.testing import CliRunner
+    _fixture_results(tmp_path, {"simple": 0.0, "oracle": 50.0})
+    real = dmap.write_atomic
+
+    def read_only(path, data):
+        if Path(path).is_relative_to(tmp_path):
+            raise PermissionError(30, "Read-only file system", str(path))
+        return real(path, data)
+    monkeypatch.setattr(dmap, "write_atomic", read_only)
+    args = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0-1",
+            "--tables", "tab:simple_oracle", "--artifacts", str(tmp_path)]
+    out = CliRunner().invoke(dmap.cli, args)
+    assert out.exit_code == 0 and "| σ = 0.3 |" in out.output and "tables printed only" in out.output
+    elsewhere = tmp_path.parent / (tmp_path.name + "_tables")
+    out = CliRunner().invoke(dmap.cli, args + ["--out", str(elsewhere)])
+    assert out.exit_code == 0 and (elsewhere / "simple_oracle.md").exists()
 
 
 def test_table_cells_from_result_files(tmp_path):
