@@ -2044,6 +2044,9 @@ EST_UPDATE_S = {"ant": {"simple": 0.011, "oracle": 0.012, "tcn": 0.016, "dmap": 
                 "half_cheetah": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
                 "walker": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
                 "hopper": {"simple": 0.009, "oracle": 0.010, "tcn": 0.012, "dmap": 0.040}}
+# bf16 encoders divide those update times (bench --what update, hopper and ant, 1 thread: dmap
+# 1.7-2.0x, tcn 1.2-1.9x); RMA's SAC phase is the fp32 Oracle's.
+EST_BF16_SPEEDUP = {"dmap": 1.7, "tcn": 1.2}
 EST_STEP_S = 0.0007          # env step + acting, per env step of a trainer
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
@@ -2056,7 +2059,10 @@ def estimate_cpu_s(cell, profile, n_bodies=TESTSET_SIZE):
     if arch == "dmap-ne":
         return eval_s
     base = "oracle" if arch == "rma" else arch
-    sac = budget["env_steps"] * (EST_STEP_S + budget["utd"] * EST_UPDATE_S[env_name][base]) + eval_s
+    update_s = EST_UPDATE_S[env_name][base]
+    if default_precision(base) == "bf16":
+        update_s /= EST_BF16_SPEEDUP.get(base, 1.0)
+    sac = budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s) + eval_s
     if arch == "rma":
         rma = RMA_PROFILES[profile]
         sac += rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)

@@ -1239,6 +1239,30 @@ def test_committed_cells_re_evaluate_to_their_stored_returns():
         assert np.round(out["speeds"], 6).tolist() == stored["speeds"][:3]
 
 
+def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_path):
+    cells = committed_cells()
+    if not cells:
+        pytest.skip("no trained cells are committed under artifacts/")
+    shutil.copytree(dmap.ROOT / "artifacts" / "hopper", tmp_path / "hopper")
+    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    env_name, arch, sigma, seed = _cell_key(cells[0])
+    out = run_cli("reproduce", "--bodies", "3", "--envs", env_name, "--sigmas", str(sigma), "--seeds", "0-2",
+                  "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert run_cli("eval", "--env", env_name, "--arch", arch, "--sigma", str(sigma), "--seed", str(seed),
+                   "--bodies", "3", "--test-sigma", str(sigma), "--artifacts", str(tmp_path)).returncode == 0
+    assert {p: p.read_bytes() for p in before} == before                # every committed file as it was
+    assert dmap.eval_path(tmp_path, env_name, arch, sigma, seed, sigma, 3).exists()
+
+
+def test_dockerfile_runs_the_readmes_install_line():
+    readme, dockerfile = (dmap.ROOT / "README.md").read_text(), (dmap.ROOT / "Dockerfile").read_text()
+    runs = [line.split("RUN ", 1)[1].strip() for line in dockerfile.splitlines() if line.startswith("RUN pip")]
+    assert runs and all(f"\n{cmd}\n" in readme for cmd in runs)
+    assert re.search(r"^FROM python:\d+\.\d+\.\d+-", dockerfile, re.M) and "PYTHONUNBUFFERED=1" in dockerfile
+    assert re.search(r"^USER (?!root|0)", dockerfile, re.M)
+
+
 def test_committed_artifacts_stay_small():
     tracked = subprocess.run(["git", "-C", str(dmap.ROOT), "ls-files", "artifacts"], capture_output=True,
                              text=True).stdout.split()
