@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import functools
 import hashlib
 import io
@@ -1371,6 +1372,64 @@ class Rollout:
         self.envs.close()
 
 
+# --- Cells: the one key of every artifact ----------------------------------------------------
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    """One cached result (SPEC §5): (env, arch, sigma, seed), validated, sigma a canonical float.
+
+    Its files live in dir(root) = root/<env>/<arch>/sigma<σ>/seed<k>. A dmap-ne cell holds only
+    eval files: its weights are those of its `source`, the dmap cell; an rma cell `needs` the
+    Oracle cell of the same key (its phase 1)."""
+    env: str
+    arch: str
+    sigma: float
+    seed: int
+
+    def __post_init__(self):
+        check_env_name(self.env)
+        check_choice("arch", self.arch, ARCHS)
+        object.__setattr__(self, "sigma", check_sigma(self.sigma))
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
+            raise DmapError(f"seed must be a non-negative integer, got {self.seed!r}")
+        object.__setattr__(self, "seed", int(self.seed))
+
+    @classmethod
+    def of(cls, cfg):
+        return cls(cfg["env"], cfg["arch"], cfg["sigma"], cfg["seed"])
+
+    @classmethod
+    def at(cls, d):
+        """The cell whose directory is d (.../<env>/<arch>/sigma<σ>/seed<k>)."""
+        d = Path(d)
+        try:
+            return cls(d.parents[2].name, d.parents[1].name, float(d.parent.name.removeprefix("sigma")),
+                       int(d.name.removeprefix("seed")))
+        except (IndexError, ValueError):
+            raise DmapError(f"{d} is not a cell directory (<env>/<arch>/sigma<σ>/seed<k>)") from None
+
+    @property
+    def label(self):
+        return f"{self.env}/{self.arch}/sigma{self.sigma}/seed{self.seed}"
+
+    @property
+    def source(self):
+        return dataclasses.replace(self, arch="dmap") if self.arch == "dmap-ne" else self
+
+    @property
+    def needs(self):
+        return dataclasses.replace(self, arch="oracle") if self.arch == "rma" else None
+
+    def dir(self, root):
+        return Path(root) / self.env / self.arch / f"sigma{self.sigma}" / f"seed{self.seed}"
+
+    def eval_path(self, root, test_sigma, n_bodies=TESTSET_SIZE):
+        """The body count is part of an eval's identity: a quick look (--bodies 5) gets its own
+        file and never overwrites the full results."""
+        tail = "" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}"
+        return self.dir(root) / f"eval_sigma{test_sigma}{tail}.json"
+
+
 # --- One training run -------------------------------------------------------------------------
 
 def flag(name):
@@ -1392,9 +1451,8 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
         raise DmapError(f"arch {arch!r} cannot be trained{hint}; choose from {', '.join(TRAINABLE)}")
     if profile not in PROFILES:
         raise DmapError(f"unknown profile {profile!r}: choose from {', '.join(PROFILES)}")
-    if not isinstance(seed, int) or seed < 0:
-        raise DmapError(f"seed must be a non-negative integer, got {seed}")
-    cfg = {"env": env_name, "arch": arch, "sigma": check_sigma(sigma), "seed": seed, "profile": profile,
+    cell = Cell(env_name, arch, sigma, seed)
+    cfg = {"env": cell.env, "arch": arch, "sigma": cell.sigma, "seed": cell.seed, "profile": profile,
            "buffer_size": REPLAY_SIZE[env_name], "prioritized": PRIORITIZED[env_name], **SAC_HPARAMS,
            **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch == "rma" else {}),
            **({"attention": "formula"} if arch == "dmap" else {}),
@@ -1610,7 +1668,7 @@ def cell_lock(d, log=print):
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
     """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
-    d = cell_dir(root, cfg["env"], cfg["arch"], cfg["sigma"], cfg["seed"])
+    d = Cell.of(cfg).dir(root)
     with cell_lock(d, log):
         status = "new" if force else cell_status(d, cfg)
         if status == "done":
@@ -1739,7 +1797,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     torch.manual_seed(cfg["seed"])
     oracle_cfg = {k: v for k, v in cfg.items() if not k.startswith("rma_")} | {
         "arch": "oracle", "precision": default_precision("oracle", device)}
-    oracle_dir = cell_dir(root, cfg["env"], "oracle", cfg["sigma"], cfg["seed"])
+    oracle_dir = Cell.of(cfg).needs.dir(root)
     if cell_status(oracle_dir, oracle_cfg) != "done":
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
         train(oracle_cfg, root, device, threads, False, progress, log)
@@ -1862,6 +1920,19 @@ def check_policy_file(d):
                         "the cell with --force")
 
 
+def trained_dir(root, cell, profile=None):
+    """The directory of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are
+    trained, with `profile` when given, and intact; else None. Whether a cell must be retrained
+    for another config is train's question (cell_status), not this one."""
+    d = cell.source.dir(root)
+    try:
+        meta = json.loads((d / "meta.json").read_text())
+        check_policy_file(d)
+    except (OSError, ValueError, DmapError):
+        return None
+    return d if profile in (None, meta.get("profile")) else None
+
+
 def load_policy(d):
     """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
     d = Path(d)
@@ -1882,15 +1953,6 @@ def load_policy(d):
 # grid (plan, executors). Uses sections 1-6.
 # =============================================================================================
 
-def cell_dir(root, env_name, arch, sigma, seed):
-    return Path(root) / env_name / arch / f"sigma{sigma}" / f"seed{seed}"
-
-
-def eval_path(root, env_name, arch, sigma, seed, test_sigma, n_bodies=TESTSET_SIZE):
-    """The body count is part of an eval's identity: a quick look (--bodies 5) gets its own file
-    and never overwrites the full results."""
-    tail = "" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}"
-    return cell_dir(root, env_name, arch, sigma, seed) / f"eval_sigma{test_sigma}{tail}.json"
 
 
 def load_eval(path, env_name, test_sigma, field="returns"):
@@ -1957,19 +2019,18 @@ def _eval_chunk(args):
     return evaluate_bodies(actor, env_name, bodies, indices, ablate)
 
 
-def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jobs=1, force=False,
-                  n_bodies=TESTSET_SIZE, log=print):
+def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bodies=TESTSET_SIZE, log=print):
     """Zero-shot eval of a trained cell on the fixed test sets -> eval_sigma<σ>.json (SPEC §6).
 
     dmap-ne reads the dmap cell's weights with every e_j zeroed; its files go to the dmap-ne cell.
     Already evaluated test sigmas are skipped (after their checksum is checked) unless force."""
-    source = cell_dir(root, env_name, "dmap" if arch == "dmap-ne" else arch, sigma, seed)
+    env_name, arch, source = cell.env, cell.arch, cell.source.dir(root)
     actor, _ = load_policy(source)   # checked against meta.json once, shared by every chunk
     meta = json.loads((source / "meta.json").read_text())
     check_positive("jobs", jobs)
     written, code = [], code_version()
     for test_sigma in test_sigmas:
-        path = eval_path(root, env_name, arch, sigma, seed, test_sigma, n_bodies)
+        path = cell.eval_path(root, test_sigma, n_bodies)
         kept = load_eval(path, env_name, test_sigma, "speeds")[0] if path.exists() and not force else None
         if kept is not None and len(kept) == n_bodies:   # files from before speeds were kept are redone
             continue
@@ -1984,7 +2045,7 @@ def evaluate_cell(root, env_name, arch, sigma, seed, test_sigmas=SIGMAS_TEST, jo
                 results = list(pool.map(_eval_chunk, chunks))
         out = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
         returns = out["returns"]
-        write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": sigma, "seed": seed,
+        write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": cell.sigma, "seed": cell.seed,
                                        "test_sigma": test_sigma, "testset_sha256": sha,
                                        "profile": meta["profile"], "policy_sha256": meta["policy_sha256"],
                                        "deterministic": True, "evaluated_at": code,
@@ -2011,7 +2072,7 @@ def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSE
     test bodies (and trained with `profile`, when given: a table never mixes budgets)."""
     found = {}
     for seed in seeds:
-        path = eval_path(root, env_name, arch, sigma, seed, test_sigma, n_bodies)
+        path = Cell(env_name, arch, sigma, seed).eval_path(root, test_sigma, n_bodies)
         if path.exists():
             values, trained_with = load_eval(path, env_name, test_sigma, field)
             if values is not None and len(values) == n_bodies and profile in (None, trained_with):
@@ -2053,7 +2114,7 @@ EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
 def estimate_cpu_s(cell, profile, n_bodies=TESTSET_SIZE):
     """Rough CPU seconds to train and evaluate one cell from scratch (dependencies included)."""
-    env_name, arch, _, _ = cell
+    env_name, arch = cell.env, cell.arch
     budget = PROFILES[profile]
     eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
     if arch == "dmap-ne":
@@ -2071,27 +2132,19 @@ def estimate_cpu_s(cell, profile, n_bodies=TESTSET_SIZE):
 
 def cell_state(root, cell, profile, n_bodies):
     """'evaluated', 'trained' (not evaluated on every test sigma) or 'missing'."""
-    env_name, arch, sigma, seed = cell
-    if all(cell_results(root, env_name, arch, sigma, [seed], t, n_bodies, profile) for t in SIGMAS_TEST):
+    if all(cell_results(root, cell.env, cell.arch, cell.sigma, [cell.seed], t, n_bodies, profile)
+           for t in SIGMAS_TEST):
         return "evaluated"
-    source = "dmap" if arch == "dmap-ne" else arch
-    d = cell_dir(root, env_name, source, sigma, seed)
-    with contextlib.suppress(DmapError):
-        if cell_status(d, train_config(env_name, source, sigma, seed, profile)) == "done":
-            return "trained"
-    return "missing"
+    return "trained" if trained_dir(root, cell, profile) is not None else "missing"
 
 
 def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: None):
     """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it."""
-    env_name, arch, sigma, seed = cell
-    if os.environ.get("DMAP_FAIL_CELL") == cell_label(cell):   # test hook: a failing cell
-        raise RuntimeError("DMAP_FAIL_CELL asked this cell to fail")
-    source = "dmap" if arch == "dmap-ne" else arch
+    source = cell.source
     if train_missing:
-        train(train_config(env_name, source, sigma, seed, profile), root, device="cpu", threads=1,
-              progress=False, log=log)
-    evaluate_cell(root, env_name, arch, sigma, seed, n_bodies=n_bodies, log=log)
+        train(train_config(source.env, source.arch, source.sigma, source.seed, profile), root, device="cpu",
+              threads=1, progress=False, log=log)
+    evaluate_cell(root, cell, n_bodies=n_bodies, log=log)
 
 
 def _raise_interrupted(signum, frame):
@@ -2107,18 +2160,13 @@ def _fill_cell_task(args):
         fill_cell(*args)
         return None
     except KeyboardInterrupt:
-        raise Interrupted(f"{cell_label(args[1])}: stopped by signal {signal.SIGINT}", signal.SIGINT) from None
+        raise Interrupted(f"{args[1].label}: stopped by signal {signal.SIGINT}", signal.SIGINT) from None
     except Interrupted:
         raise
     except Exception as e:  # noqa: BLE001  (any failure of one cell is reported with its key)
         return f"{type(e).__name__}: {e}"
     finally:
         signal.signal(signal.SIGTERM, previous)
-
-
-def cell_label(cell):
-    env_name, arch, sigma, seed = cell
-    return f"{env_name}/{arch}/sigma{sigma}/seed{seed}"
 
 
 def _outcome(fn, *args):
@@ -2191,9 +2239,8 @@ def start_ray(address):
     except ImportError:
         raise DmapError("--executor ray needs Ray: pip install -r requirements-ray.txt") from None
     if not ray.is_initialized():
-        env = {k: os.environ[k] for k in ("DMAP_FAIL_CELL",) if k in os.environ}
         ray.init(address=None if address in (None, "local") else address, include_dashboard=False,
-                 log_to_driver=False, runtime_env={"env_vars": env} if env else None)
+                 log_to_driver=False)
     return ray
 
 
@@ -2204,8 +2251,9 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
     executor "local": `jobs` processes here; "ray": one Ray task per cell (start_ray first).
     Two waves: RMA and DMAP-ne read the Oracle and DMAP cells, so they run after them."""
     check_positive("jobs", jobs)
-    later = ("rma", "dmap-ne")
-    waves = [sorted((c for c in cells if (c[1] in later) == second), key=lambda c: -estimate_cpu_s(c, profile))
+    cells = [c if isinstance(c, Cell) else Cell(*c) for c in cells]
+    waves = [sorted((c for c in cells if (c.needs is not None or c.source != c) == second),
+                    key=lambda c: -estimate_cpu_s(c, profile))
              for second in (False, True)]   # longest first: the last cells to finish are short
     failed, done, total, stopped = {}, 0, len(cells), []
     with _stop_signals() as stop, _progress(True, total, "cells") as bar:
@@ -2220,13 +2268,13 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
                 done += 1
                 if error is not None:
                     failed[task[1]] = error
-                log(f"[{done}/{total}] {cell_label(task[1])}: {'FAILED: ' + error if error else 'done'} "
+                log(f"[{done}/{total}] {task[1].label}: {'FAILED: ' + error if error else 'done'} "
                     f"({done - len(failed)} done, {len(failed)} failed, {total - done} running or queued)")
                 if bar is not None:
                     bar.update(1)
             if stop["signal"] is not None:
                 raise Interrupted(f"grid stopped by signal {stop['signal']}: {done - len(failed)} cells done, "
-                                  f"{len(stopped)} stopped mid-cell ({', '.join(map(cell_label, stopped)) or '-'}; training resumes "
+                                  f"{len(stopped)} stopped mid-cell ({', '.join(c.label for c in stopped) or '-'}; training resumes "
                                   f"from its checkpoint), "
                                   f"{total - done - len(stopped)} not started; rerun the same command to resume",
                                   stop["signal"])
@@ -2476,12 +2524,9 @@ def _trained(ctx, env_name, arch, sigma):
     """{seed: cell dir} of the asked seeds trained with ctx's profile; the others are missing."""
     found, missing = {}, []
     for seed in ctx["seeds"]:
-        d = cell_dir(ctx["root"], env_name, arch, sigma, seed)
-        try:
-            ok = json.loads((d / "meta.json").read_text())["profile"] == ctx["profile"]
-        except (OSError, ValueError, KeyError):
-            ok = False
-        (found.__setitem__(seed, d) if ok else missing.append(cell_label((env_name, arch, sigma, seed))))
+        cell = Cell(env_name, arch, sigma, seed)
+        d = trained_dir(ctx["root"], cell, ctx["profile"])
+        (found.__setitem__(seed, d) if d is not None else missing.append(cell.label))
     return found, missing
 
 
@@ -2495,7 +2540,7 @@ def _per_body(ctx, env_name, arch, sigma, test_sigma, missing, field="returns"):
     """Per-body mean return (or speed, ...) over the asked seeds (None if any seed is missing)."""
     res = cell_results(ctx["root"], env_name, arch, sigma, ctx["seeds"], test_sigma, ctx["n_bodies"], ctx["profile"],
                        field)
-    lost = [cell_label((env_name, arch, sigma, k)) + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
+    lost = [Cell(env_name, arch, sigma, k).label + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
     missing += lost
     return None if lost else np.mean(list(res.values()), axis=0)
 
@@ -3173,8 +3218,8 @@ def _eval_options(fn):
 def _evaluate(env_name, arch, sigma, seed, test_sigmas, n_bodies, jobs, force, artifacts):
     check_env_name(env_name)
     test_sigmas = _list(test_sigmas, float, SIGMAS_TEST, "test sigma")
-    written = evaluate_cell(artifacts, env_name, arch, check_sigma(sigma), seed, test_sigmas, jobs, force,
-                            n_bodies, log=click.echo)
+    written = evaluate_cell(artifacts, Cell(env_name, arch, sigma, seed), test_sigmas, jobs, force, n_bodies,
+                            log=click.echo)
     if not written:
         click.echo("already evaluated on every test sigma asked (--force re-evaluates)")
 
@@ -3235,7 +3280,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
     if not Path(artifacts).is_dir() and not train_missing:
         raise DmapError(f"--artifacts {artifacts} does not exist: give the directory of the cached cells "
                         "(or add --train to create it and train into it)")
-    cells = [(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
+    cells = [Cell(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
     state = {c: cell_state(artifacts, c, profile, n_bodies) for c in cells}
     counts = {s: sum(v == s for v in state.values()) for s in ("evaluated", "trained", "missing")}
     missing = [c for c in cells if state[c] == "missing"]
@@ -3267,7 +3312,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
                f"note: tables printed only, {out} is not writable ({unwritable}); --out DIR writes them elsewhere")
     if failed:
         for cell, error in failed.items():
-            click.echo(f"failed: {cell_label(cell)}: {error}", err=True)
+            click.echo(f"failed: {cell.label}: {error}", err=True)
         raise DmapError(f"{len(failed)} of {len(todo)} cells failed (listed above); rerun to retry them")
 
 

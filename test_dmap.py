@@ -1,5 +1,6 @@
 """Tests of dmap.py, grouped in the order of its sections (smoke budgets only)."""
 import copy
+import dataclasses
 import json
 import multiprocessing as mp
 import os
@@ -864,7 +865,7 @@ def trained_cells(tmp_path_factory):
 
 
 def test_a_body_is_evaluated_the_same_alone_or_in_a_batch(trained_cells):
-    actor, _ = dmap.load_policy(dmap.cell_dir(trained_cells, "hopper", "dmap", 0.3, 0))
+    actor, _ = dmap.load_policy(dmap.Cell("hopper", "dmap", 0.3, 0).dir(trained_cells))
     bodies = dmap.load_testset("hopper", 0.3)[0][:3]
     together = dmap.evaluate_bodies(actor, "hopper", bodies, range(3))
     alone = dmap.evaluate_bodies(actor, "hopper", bodies[1:2], [1])
@@ -885,11 +886,11 @@ def test_a_policy_that_does_nothing_has_speed_zero():
 
 
 def test_rma_phase2_lowers_its_loss_and_keeps_the_oracle_frozen(trained_cells):
-    d = dmap.cell_dir(trained_cells, "hopper", "rma", 0.3, 0)
+    d = dmap.Cell("hopper", "rma", 0.3, 0).dir(trained_cells)
     rounds = [r.split(",") for r in (d / "curve.csv").read_text().splitlines()]
     loss = [float(r[rounds[0].index("regression_loss")]) for r in rounds[1:]]
     assert len(loss) == 2 and loss[-1] < loss[0]
-    oracle = torch.load(dmap.cell_dir(trained_cells, "hopper", "oracle", 0.3, 0) / "policy.pt", weights_only=True)
+    oracle = torch.load(dmap.Cell("hopper", "oracle", 0.3, 0).dir(trained_cells) / "policy.pt", weights_only=True)
     rma = torch.load(d / "policy.pt", weights_only=True)["actor"]
     for key, value in oracle["actor"].items():
         assert torch.equal(rma[f"oracle.{key}"], value), key
@@ -899,13 +900,13 @@ def test_rma_phase2_lowers_its_loss_and_keeps_the_oracle_frozen(trained_cells):
 
 def test_dmap_ne_uses_the_dmap_weights_and_differs(trained_cells):
     for arch in ("dmap", "dmap-ne"):
-        dmap.evaluate_cell(trained_cells, "hopper", arch, 0.3, 0, [0.3], n_bodies=3, log=lambda *_: None)
-    files = {a: json.loads(dmap.eval_path(trained_cells, "hopper", a, 0.3, 0, 0.3, 3).read_text())
+        dmap.evaluate_cell(trained_cells, dmap.Cell("hopper", arch, 0.3, 0), [0.3], n_bodies=3, log=lambda *_: None)
+    files = {a: json.loads(dmap.Cell("hopper", a, 0.3, 0).eval_path(trained_cells, 0.3, 3).read_text())
              for a in ("dmap", "dmap-ne")}
     assert len(files["dmap"]["speeds"]) == 3 and len(files["dmap"]["distances"]) == 3
     steps = np.array(files["dmap"]["lengths"]) * 0.0165
     np.testing.assert_allclose(files["dmap"]["speeds"], np.array(files["dmap"]["distances"]) / steps, atol=1e-5)
-    assert not dmap.eval_path(trained_cells, "hopper", "dmap", 0.3, 0, 0.3).exists()   # 3 bodies: own file
+    assert not dmap.Cell("hopper", "dmap", 0.3, 0).eval_path(trained_cells, 0.3).exists()   # 3 bodies: own file
     assert files["dmap"]["policy_sha256"] == files["dmap-ne"]["policy_sha256"]
     assert files["dmap"]["returns"] != files["dmap-ne"]["returns"]
     assert files["dmap-ne"]["evaluated_at"] == dmap.code_version()   # the code that evaluated it
@@ -920,7 +921,7 @@ def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
         for seed in seeds:
             returns = np.round(body + shift + rng.normal(0, 20, n), 1)
             speeds = np.round(np.full(n, 0.02) if arch == "tcn" else rng.uniform(0.3, 0.6, n), 3)
-            dmap.write_atomic(dmap.eval_path(root, "hopper", arch, 0.3, seed, 0.3), json.dumps(
+            dmap.write_atomic(dmap.Cell("hopper", arch, 0.3, seed).eval_path(root, 0.3), json.dumps(
                 {"returns": returns.tolist(), "speeds": speeds.tolist(), "testset_sha256": checksum,
                  "profile": "smoke"}))
 
@@ -969,7 +970,7 @@ def test_reproduce_tiny_grid_trains_caches_and_reevaluates(tmp_path):
     assert "evaluated 4" in second.stdout and ": done" not in second.stdout
     assert _tables(tmp_path / "a") == tables and second.stdout.split("\n", 1)[1] == first.stdout.split(
         "\n", 1)[1].split("[4/4]")[1].split("\n", 1)[1]
-    one = dmap.eval_path(tmp_path / "a", "hopper", "oracle", 0.3, 1, 0.7)
+    one = dmap.Cell("hopper", "oracle", 0.3, 1).eval_path(tmp_path / "a", 0.7, 3)
     stored = one.read_text()
     one.unlink()
     third = run_cli(*grid, "--artifacts", str(tmp_path / "a"))
@@ -986,7 +987,7 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
         out = run_cli("reproduce", *args, "--artifacts", str(tmp_path))
         assert out.returncode != 0 and message in out.stderr and len(out.stderr.strip().splitlines()) == 1
     _fixture_results(tmp_path, {"simple": 0.0}, seeds=(0,))
-    path = dmap.eval_path(tmp_path, "hopper", "simple", 0.3, 0, 0.3)
+    path = dmap.Cell("hopper", "simple", 0.3, 0).eval_path(tmp_path, 0.3)
     path.write_text(path.read_text().replace('"testset_sha256": "', '"testset_sha256": "0'))
     out = run_cli("reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0", "--artifacts", str(tmp_path))
     assert out.returncode != 0 and "checksum mismatch" in out.stderr and "Traceback" not in out.stderr
@@ -1030,10 +1031,13 @@ def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
     pytest.importorskip("ray")
     local = run_cli(*TINY, "--artifacts", str(tmp_path / "local"))
     assert local.returncode == 0, local.stderr
-    env = dict(os.environ, DMAP_FAIL_CELL="hopper/oracle/sigma0.3/seed1")
-    first = run_cli(*TINY, "--executor", "ray", "--address", "local", "--artifacts", str(tmp_path / "ray"), env=env)
+    broken = dmap.Cell("hopper", "oracle", 0.3, 1).dir(tmp_path / "ray") / "checkpoint.pt"
+    broken.parent.mkdir(parents=True)
+    broken.write_bytes(b"PK\x03\x04 truncated")                      # this cell fails: a corrupt checkpoint
+    first = run_cli(*TINY, "--executor", "ray", "--address", "local", "--artifacts", str(tmp_path / "ray"))
     assert first.returncode != 0 and "hopper/oracle/sigma0.3/seed1: FAILED" in first.stdout
     assert first.stdout.count(": done") == 3 and "1 of 4 cells failed" in first.stderr
+    broken.unlink()
     second = run_cli(*TINY, "--executor", "ray", "--artifacts", str(tmp_path / "ray"))
     assert second.returncode == 0, second.stderr
     assert "missing 1 " in second.stdout and "[1/1] hopper/oracle/sigma0.3/seed1: done" in second.stdout
@@ -1047,7 +1051,7 @@ def test_two_drivers_on_one_artifacts_directory(tmp_path):
     assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
     for arch in ("simple", "oracle"):
         for seed in (0, 1):
-            d = dmap.cell_dir(tmp_path, "hopper", arch, 0.3, seed)
+            d = dmap.Cell("hopper", arch, 0.3, seed).dir(tmp_path)
             dmap.load_policy(d)
             steps = [r.split(",")[0] for r in (d / "curve.csv").read_text().splitlines()[1:]]
             assert steps == [str(s) for s in range(100, 601, 100)]
@@ -1153,7 +1157,7 @@ def test_table_cells_from_result_files(tmp_path):
         for seed in (0, 1):
             returns = rng.normal(1000 + shift, 50, 100)
             data[arch, seed] = returns
-            dmap.write_atomic(dmap.eval_path(tmp_path, "hopper", arch, 0.3, seed, 0.3),
+            dmap.write_atomic(dmap.Cell("hopper", arch, 0.3, seed).eval_path(tmp_path, 0.3),
                               json.dumps({"returns": returns.tolist(), "lengths": [1000] * 100,
                                           "testset_sha256": checksum, "profile": "smoke"}))
     table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
@@ -1215,19 +1219,15 @@ def test_sigmoid_fit_recovers_known_parameters():
 
 def committed_cells():
     return sorted(p.parent for p in (dmap.ROOT / "artifacts").glob("*/*/sigma*/seed*/meta.json")
-                  if dmap.eval_path(dmap.ROOT / "artifacts", *_cell_key(p.parent), _cell_key(p.parent)[2]).exists())
-
-
-def _cell_key(d):
-    return d.parent.parent.parent.name, d.parent.parent.name, float(d.parent.name[5:]), int(d.name[4:])
+                  if dmap.Cell.at(p.parent).eval_path(dmap.ROOT / "artifacts", dmap.Cell.at(p.parent).sigma).exists())
 
 
 def test_committed_cells_re_evaluate_to_their_stored_returns():
     cells = committed_cells()
     if not cells:
         pytest.skip("no trained cells are committed under artifacts/")
-    env_name, arch, sigma, seed = _cell_key(cells[0])
-    stored = json.loads(dmap.eval_path(dmap.ROOT / "artifacts", env_name, arch, sigma, seed, sigma).read_text())
+    env_name, arch, sigma, seed = dataclasses.astuple(dmap.Cell.at(cells[0]))
+    stored = json.loads(dmap.Cell(env_name, arch, sigma, seed).eval_path(dmap.ROOT / "artifacts", sigma).read_text())
     actor, cfg = dmap.load_policy(cells[0])
     assert cfg["profile"] == stored["profile"] and stored["policy_sha256"] == json.loads(
         (cells[0] / "meta.json").read_text())["policy_sha256"]
@@ -1245,14 +1245,14 @@ def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_pa
         pytest.skip("no trained cells are committed under artifacts/")
     shutil.copytree(dmap.ROOT / "artifacts" / "hopper", tmp_path / "hopper")
     before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
-    env_name, arch, sigma, seed = _cell_key(cells[0])
+    env_name, arch, sigma, seed = dataclasses.astuple(dmap.Cell.at(cells[0]))
     out = run_cli("reproduce", "--bodies", "3", "--envs", env_name, "--sigmas", str(sigma), "--seeds", "0-2",
                   "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
     assert out.returncode == 0, out.stderr
     assert run_cli("eval", "--env", env_name, "--arch", arch, "--sigma", str(sigma), "--seed", str(seed),
                    "--bodies", "3", "--test-sigma", str(sigma), "--artifacts", str(tmp_path)).returncode == 0
     assert {p: p.read_bytes() for p in before} == before                # every committed file as it was
-    assert dmap.eval_path(tmp_path, env_name, arch, sigma, seed, sigma, 3).exists()
+    assert dmap.Cell(env_name, arch, sigma, seed).eval_path(tmp_path, sigma, 3).exists()
 
 
 def test_dockerfile_runs_the_readmes_install_line():
