@@ -1036,9 +1036,6 @@ def keep_freed_memory():
     return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
 
 
-MALLOC_TUNED = keep_freed_memory()
-
-
 def squashed_sample(mean, log_std):
     """a = tanh(u), u ~ N(mean, std), and log pi(a) with the tanh change of variables."""
     eps = torch.randn_like(mean)
@@ -1313,8 +1310,16 @@ class Replay:
 
 # --- Env workers ------------------------------------------------------------------------------
 
-# How env workers start: fork is instant; a Ray task (a threaded process) sets "forkserver".
-ENV_WORKER_START = "fork"
+# The process-wide settings, made once by init_process() at the start of a CLI command, a test
+# session or a Ray task; nothing happens at import.
+PROCESS = {"malloc_tuned": False, "env_worker_start": "fork"}
+
+
+def init_process(env_worker_start="fork"):
+    """Tune malloc for the update's temporaries (keep_freed_memory) and say how env workers
+    start: fork is instant; a Ray task (a threaded process) needs "forkserver"."""
+    PROCESS.update(malloc_tuned=keep_freed_memory(), env_worker_start=env_worker_start)
+    return PROCESS
 
 
 def _worker_env(env_name, sigma, max_episode_steps):
@@ -1337,7 +1342,7 @@ class Rollout:
     def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS, time_limit="bootstrap"):
         self.limit_is_terminal = check_choice("time_limit", time_limit, SAC_CHOICES["time_limit"]) == "terminal"
         fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps)] * n_envs
-        self.envs = gym.vector.AsyncVectorEnv(fns, context=ENV_WORKER_START,
+        self.envs = gym.vector.AsyncVectorEnv(fns, context=PROCESS["env_worker_start"],
                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         self.obs, info = self.envs.reset(seed=seed)
         self.morphology = info["morphology"].astype(np.float32)
@@ -2206,7 +2211,7 @@ def _ray_cell(dmap_root, task):
     import sys as _sys
     _sys.path.insert(0, dmap_root)
     import dmap as _dmap
-    _dmap.ENV_WORKER_START = "forkserver"
+    _dmap.init_process(env_worker_start="forkserver")
     return _dmap._fill_cell_task(task)
 
 
@@ -2957,7 +2962,7 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
 
 def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
     """(updates/s, page faults per update) of n SAC updates in a new process."""
-    code = ("import json, resource, time, torch, dmap; torch.set_num_threads(1); "
+    code = ("import json, resource, time, torch, dmap; dmap.init_process(); torch.set_num_threads(1); "
             f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}); s.update(b); "
             "f, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter(); "
             f"[s.update(b) for _ in range({n})]; "
@@ -3142,6 +3147,7 @@ ARTIFACTS_OPTION = click.option("--artifacts", type=click.Path(file_okay=False),
                                                 "max_content_width": 100, "terminal_width": 100})
 def cli():
     """DMAP (NeurIPS 2022) and its baselines on morphology-perturbed PyBullet bodies."""
+    init_process()
 
 
 @cli.command()

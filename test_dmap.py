@@ -22,6 +22,7 @@ from gymnasium.utils.env_checker import check_env
 import dmap
 
 ENVS = dmap.ENV_NAMES
+dmap.init_process()   # what every CLI command does first (malloc settings)
 
 
 def body_files():
@@ -539,7 +540,7 @@ def test_sac_update_moves_target_by_tau():
     assert sac.log_alpha.exp() < 1.0  # alpha moved (entropy above target at the start)
 
 
-@pytest.mark.skipif(not dmap.MALLOC_TUNED, reason="glibc only")
+@pytest.mark.skipif(not dmap.PROCESS["malloc_tuned"], reason="glibc only")
 def test_freed_memory_is_reused_instead_of_page_faulting():
     # An update's MB-sized temporaries are freed together at its end. Whether glibc's defaults
     # then give the pages back depends on the heap's layout (bench --what update shows the
