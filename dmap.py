@@ -2,8 +2,10 @@
 
 DMAP: a Distributed Morphological Attention Policy for Learning to Locomote with a
 Changing Body (Chiappa, Marin Vargas, Mathis, NeurIPS 2022). One file, read top to bottom:
-constants and profiles -> morphology and environments -> history -> networks -> SAC ->
-replay and training -> evaluation and statistics -> tables and benchmarks -> CLI.
+constants and config -> I/O helpers -> morphology, environments and the history H(t) ->
+networks -> SAC -> replay and env workers -> cells and artifacts -> training -> evaluation and
+statistics -> the reproduce grid -> tables -> figures -> CLI -> appendix (the paper's values,
+benchmarks).
 The specification this file implements is SPEC.md; `python dmap.py --help` lists the commands.
 """
 from __future__ import annotations
@@ -28,10 +30,15 @@ from pathlib import Path
 import click
 import gymnasium as gym
 import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
 
 # =============================================================================================
-# 1. Constants and profiles
-# Owns every fixed number of the paper and SPEC.md; uses nothing else in this file.
+# 1. Constants, profiles and the training config
+# Owns every fixed number of the paper, SPEC.md and the authors' SAC, and the errors; uses nothing
+# else in this file.
 # =============================================================================================
 
 T = 30                                  # history length (transitions), paper Appendix A.2
@@ -48,6 +55,7 @@ ARCHS = ("simple", "oracle", "tcn", "rma", "dmap", "dmap-ne")
 ARCH_LABELS = {"simple": "Simple", "oracle": "Oracle", "tcn": "TCN", "rma": "RMA", "dmap": "DMAP",
                "dmap-ne": "DMAP-ne"}
 ENV_LABELS = {"ant": "Ant", "half_cheetah": "Half Cheetah", "walker": "Walker", "hopper": "Hopper"}
+TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
 # Budgets (SPEC §4); every value can be overridden by a flag of `train`.
 PROFILES = {
     "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2, "buffer_size": 4000,
@@ -57,6 +65,34 @@ PROFILES = {
     "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 10_000, "checkpoint_every": 100_000},
 }
+
+SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0,
+               # where the paper is silent, the authors' RLlib 1.6 SAC (sac_torch_policy):
+               "critic_loss": "huber",      # Huber (delta 1), a mean per critic; "mse": squared error
+               "per_priority": "mean",      # PER priority 0.5 (|td1| + |td2|); "max": the larger one
+               "per_weights": "buffer",     # IS weights / the buffer-wide largest; "batch": the batch's
+               "adam_eps": 1e-7,
+               # our deliberate deviation: RLlib (no_done_at_end false) ends the bootstrap at the
+               # 1000-step limit; "bootstrap" treats the limit as a truncation, as it is
+               "time_limit": "bootstrap"}
+SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
+               "per_weights": ("buffer", "batch"), "time_limit": ("bootstrap", "terminal")}
+
+REPLAY_SIZE = {"ant": 1_000_000, "half_cheetah": 300_000, "walker": 300_000, "hopper": 300_000}
+PRIORITIZED = {"ant": False, "half_cheetah": True, "walker": True, "hopper": True}
+PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
+# RMA phase 2 (SPEC §3, ref): rounds x episodes gathered by the student, epochs over the growing set.
+RMA_HPARAMS = {"rma_lr": 1e-3, "rma_batch_size": 32}
+RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
+                "quick": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
+                "paper": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000}}
+ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
+PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
+ENCODER_ARCHS = ("tcn", "rma", "dmap")
+# What a config written before a key existed meant (those cells were trained that way).
+LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
+                 "time_limit": "bootstrap", "attention": "formula", "precision": "fp32"}
+NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not change the result
 
 
 class DmapError(ValueError):
@@ -70,11 +106,10 @@ def check_choice(name, value, allowed):
 
 
 # =============================================================================================
-# 2. Morphology and environments
-# Owns the perturbation groups, the perturbed MJCF, the gymnasium envs and the test sets.
-# Uses section 1 and the stock robots and rewards of pybullet_envs_gymnasium.
+# 2. I/O helpers
+# Owns atomic writes (umask modes), checked reads of our JSON and torch files, and quiet C output.
+# Uses section 1.
 # =============================================================================================
-
 
 @contextlib.contextmanager
 def _quiet_stdout():
@@ -94,12 +129,67 @@ def _quiet_stdout():
             os.close(copy_fd)
 
 
+def current_umask():
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def write_atomic(path, data):
+    """Write bytes or text to path via a temp file + rename: a crash leaves the old file or none."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        os.chmod(tmp, 0o666 & ~current_umask())   # mkstemp makes 0600; a plain open would honour the umask
+        with os.fdopen(fd, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def read_json(path, fix):
+    """A JSON file of ours; a truncated or edited one is one clear error that says `fix`."""
+    try:
+        return json.loads(Path(path).read_text())
+    except ValueError as e:
+        raise DmapError(f"{path} is corrupt ({e}): {fix}") from None
+
+
+def _torch_load(path):
+    """torch.load of our own files; a truncated or foreign file is one clear error."""
+    try:
+        return torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # noqa: BLE001  (zip, pickle and OS errors all mean the same here)
+        raise DmapError(f"{path} is corrupt or truncated ({type(e).__name__}): delete it and rerun "
+                        "(a checkpoint restarts its cell from scratch)") from None
+
+
+def save_torch_atomic(path, obj):
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    write_atomic(path, buffer.getvalue())
+    return hashlib.sha256(buffer.getvalue()).hexdigest()
+
+
+# =============================================================================================
+# 3. Morphology and environments
+# Owns the perturbation groups, the perturbed MJCF, the gymnasium envs, the history H(t) a policy
+# reads, make_env and the test sets. Uses sections 1-2 and pybullet_envs_gymnasium's robots and rewards.
+# =============================================================================================
+
 with _quiet_stdout():
     import pybullet  # noqa: E402  (kept beside the code that uses it)
     import pybullet_data  # noqa: E402
     import pybullet_envs_gymnasium  # noqa: E402,F401  (registers the stock *BulletEnv-v0 ids)
     from pybullet_envs_gymnasium import gym_locomotion_envs as stock_envs  # noqa: E402
     from pybullet_envs_gymnasium import robot_locomotors as stock_robots  # noqa: E402
+
 
 # Each parameter: (name, kind, geoms). "thickness" scales the capsule/sphere radius of the
 # geoms by (1+p); "length" scales each geom's segment by (1+p) about its body's joint, and
@@ -224,7 +314,6 @@ def sample_morphology(env_name, sigma, rng, n=None):
 # --- The perturbed MJCF --------------------------------------------------------------------
 # Geometry works on the stock XML at zero joint angles. Hopper and Walker use global
 # coordinates (every point absolute); Ant and HalfCheetah local ones (relative to the body).
-
 def _vec(text):
     return np.array([float(x) for x in text.split()])
 
@@ -387,7 +476,6 @@ def _mjcf_file(text):
 # --- Robots and envs --------------------------------------------------------------------------
 # The stock robot loads its MJCF once; ours loads the perturbed one at every reset by pointing
 # the stock loader at a fresh file (os.path.join keeps an absolute path as it is).
-
 class MorphRobot:
     """Mixin over a stock robot: `xml` is the body to load at the next reset."""
     xml = None
@@ -509,7 +597,6 @@ class MorphEnv:
         return state.astype(np.float32)
 
 
-
 class AntMorphEnv(MorphEnv, stock_envs.AntBulletEnv):
     env_name = "ant"
 
@@ -528,10 +615,58 @@ class HopperMorphEnv(MorphEnv, stock_envs.HopperBulletEnv):
 
 ENV_CLASSES = {"ant": AntMorphEnv, "half_cheetah": HalfCheetahMorphEnv,
                "walker": WalkerMorphEnv, "hopper": HopperMorphEnv}
+
+
 for _name, _cls in ENV_CLASSES.items():
     if GYM_IDS[_name] not in gym.registry:
         gym.register(GYM_IDS[_name], entry_point=_cls, max_episode_steps=MAX_EPISODE_STEPS,
                      kwargs={"sigma": 0.1})
+
+
+# --- The history H(t) and the env a policy sees ------------------------------------------------
+
+class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Observation {"state": s_t, "prev_action": a_{t-1}, "history": H(t)}.
+
+    H(t) has shape (C, T) with C = N_S + N_A: row i is channel i (states, then actions),
+    column T-1 the newest pair (s_{t-1}, a_{t-1}); before the episode start it is zero.
+    """
+
+    def __init__(self, env):
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        n_s, n_a = env.observation_space.shape[0], env.action_space.shape[0]
+        self.n_s = n_s
+        self.observation_space = gym.spaces.Dict({
+            "state": env.observation_space,
+            "prev_action": gym.spaces.Box(-1.0, 1.0, (n_a,), np.float32),
+            "history": gym.spaces.Box(-np.inf, np.inf, (n_s + n_a, T), np.float32),
+        })
+        # A ring written twice (columns i and i + T), so the last T pairs are always one slice.
+        self._ring = np.zeros((n_s + n_a, 2 * T), np.float32)
+        self._i = 0
+        self._state = self._prev = None
+
+    def _obs(self):
+        return {"state": self._state.copy(), "prev_action": self._prev.copy(),
+                "history": self._ring[:, self._i:self._i + T].copy()}
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self._ring[:] = 0.0
+        self._i = 0
+        self._state, self._prev = obs, np.zeros(self.action_space.shape, np.float32)
+        return self._obs(), info
+
+    def step(self, action):
+        action = np.asarray(action, np.float32)
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        pair = np.concatenate([self._state, action])
+        self._ring[:, self._i] = pair
+        self._ring[:, self._i + T] = pair
+        self._i = (self._i + 1) % T
+        self._state, self._prev = obs, action
+        return self._obs(), reward, terminated, truncated, info
 
 
 def make_env(env_name, sigma=0.1, history=True, max_episode_steps=MAX_EPISODE_STEPS):
@@ -542,30 +677,6 @@ def make_env(env_name, sigma=0.1, history=True, max_episode_steps=MAX_EPISODE_ST
 
 
 # --- Fixed test sets ---------------------------------------------------------------------------
-
-def current_umask():
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
-
-
-def write_atomic(path, data):
-    """Write bytes or text to path via a temp file + rename: a crash leaves the old file or none."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        os.chmod(tmp, 0o666 & ~current_umask())   # mkstemp makes 0600; a plain open would honour the umask
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.encode() if isinstance(data, str) else data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-
 
 def testset_path(env_name, sigma):
     return TESTSET_DIR / f"{env_name}_sigma{sigma}.json"
@@ -624,70 +735,17 @@ def load_testset(env_name, sigma):
 
 
 # =============================================================================================
-# 3. History
-# Owns H(t), the last T (state, action) pairs that TCN, RMA and DMAP read. Uses section 1.
-# =============================================================================================
-
-class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
-    """Observation {"state": s_t, "prev_action": a_{t-1}, "history": H(t)}.
-
-    H(t) has shape (C, T) with C = N_S + N_A: row i is channel i (states, then actions),
-    column T-1 the newest pair (s_{t-1}, a_{t-1}); before the episode start it is zero.
-    """
-
-    def __init__(self, env):
-        gym.utils.RecordConstructorArgs.__init__(self)
-        gym.Wrapper.__init__(self, env)
-        n_s, n_a = env.observation_space.shape[0], env.action_space.shape[0]
-        self.n_s = n_s
-        self.observation_space = gym.spaces.Dict({
-            "state": env.observation_space,
-            "prev_action": gym.spaces.Box(-1.0, 1.0, (n_a,), np.float32),
-            "history": gym.spaces.Box(-np.inf, np.inf, (n_s + n_a, T), np.float32),
-        })
-        # A ring written twice (columns i and i + T), so the last T pairs are always one slice.
-        self._ring = np.zeros((n_s + n_a, 2 * T), np.float32)
-        self._i = 0
-        self._state = self._prev = None
-
-    def _obs(self):
-        return {"state": self._state.copy(), "prev_action": self._prev.copy(),
-                "history": self._ring[:, self._i:self._i + T].copy()}
-
-    def reset(self, **kwargs):
-        obs, info = self.env.reset(**kwargs)
-        self._ring[:] = 0.0
-        self._i = 0
-        self._state, self._prev = obs, np.zeros(self.action_space.shape, np.float32)
-        return self._obs(), info
-
-    def step(self, action):
-        action = np.asarray(action, np.float32)
-        obs, reward, terminated, truncated, info = self.env.step(action)
-        pair = np.concatenate([self._state, action])
-        self._ring[:, self._i] = pair
-        self._ring[:, self._i + T] = pair
-        self._i = (self._i + 1) % T
-        self._state, self._prev = obs, action
-        return self._obs(), reward, terminated, truncated, info
-
-
-# =============================================================================================
 # 4. Networks
-# Owns every actor and critic of SPEC §3 and the arch registry. Uses section 1 (T) and torch.
+# Owns every actor and critic of SPEC §3, the arch registry and the encoders' precision. Uses
+# sections 1-2 and torch.
 # Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
 # =============================================================================================
-
-import torch  # noqa: E402
-from torch import nn  # noqa: E402
-from torch.nn import functional as F  # noqa: E402
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 N_Z = 4          # morphology encoding size (Oracle, TCN, RMA)
 N_V = 4          # DMAP value encoding size
-ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
-PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
-ENCODER_ARCHS = ("tcn", "rma", "dmap")
+CONV = ((5, 4), (3, 1), (3, 1))  # (kernel, stride) per TCN layer: 30 -> 7 -> 5 -> 3
+CONV_FILTERS = 32
 
 
 @functools.cache
@@ -723,8 +781,6 @@ def encoder_precision(precision, device_type):
     """bf16 autocast for a history encoder: its matmuls and convs in bf16, while the weights, Adam
     and the losses stay fp32; its output is cast back to fp32. fp32: nothing changes."""
     return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16")
-CONV = ((5, 4), (3, 1), (3, 1))  # (kernel, stride) per TCN layer: 30 -> 7 -> 5 -> 3
-CONV_FILTERS = 32
 
 
 def mlp(sizes, out_act=None, layer=nn.Linear):
@@ -1001,22 +1057,6 @@ def n_params(module, trainable_only=False):
 # A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
 # =============================================================================================
 
-SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0,
-               # where the paper is silent, the authors' RLlib 1.6 SAC (sac_torch_policy):
-               "critic_loss": "huber",      # Huber (delta 1), a mean per critic; "mse": squared error
-               "per_priority": "mean",      # PER priority 0.5 (|td1| + |td2|); "max": the larger one
-               "per_weights": "buffer",     # IS weights / the buffer-wide largest; "batch": the batch's
-               "adam_eps": 1e-7,
-               # our deliberate deviation: RLlib (no_done_at_end false) ends the bootstrap at the
-               # 1000-step limit; "bootstrap" treats the limit as a truncation, as it is
-               "time_limit": "bootstrap"}
-SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
-               "per_weights": ("buffer", "batch"), "time_limit": ("bootstrap", "terminal")}
-# What a config written before a key existed meant (those cells were trained that way).
-LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
-                 "time_limit": "bootstrap", "attention": "formula", "precision": "fp32"}
-
-
 def keep_freed_memory():
     """Make glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
 
@@ -1131,22 +1171,10 @@ def random_batch(env_name, batch_size, device="cpu", generator=None):
 
 
 # =============================================================================================
-# 6. Replay and training
-# Owns the replay buffer (histories gathered by index), the env workers and `train`: one
-# resumable SAC run that writes one artifact cell (SPEC §4-5). Uses sections 1-5.
+# 6. Replay and env workers
+# Owns the replay buffer (histories gathered by index, SPEC §4), the prioritised sum tree and the
+# env worker processes with their process-wide settings. Uses sections 1-5.
 # =============================================================================================
-
-REPLAY_SIZE = {"ant": 1_000_000, "half_cheetah": 300_000, "walker": 300_000, "hopper": 300_000}
-PRIORITIZED = {"ant": False, "half_cheetah": True, "walker": True, "hopper": True}
-PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
-TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
-# RMA phase 2 (SPEC §3, ref): rounds x episodes gathered by the student, epochs over the growing set.
-RMA_HPARAMS = {"rma_lr": 1e-3, "rma_batch_size": 32}
-RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
-                "quick": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
-                "paper": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000}}
-NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not change the result
-
 
 class SumTree:
     """Priorities in a 64-ary sum tree (float64, on the replay's device); batched O(log n) ops.
@@ -1377,7 +1405,11 @@ class Rollout:
         self.envs.close()
 
 
-# --- Cells: the one key of every artifact ----------------------------------------------------
+# =============================================================================================
+# 7. Cells and artifacts
+# Owns the cell key, the artifact layout (SPEC §5), a cell's training config and the rules of
+# "done": trained with this config, intact, evaluated on which test set and body count. Uses 1-6.
+# =============================================================================================
 
 @dataclasses.dataclass(frozen=True)
 class Cell:
@@ -1435,8 +1467,7 @@ class Cell:
         return self.dir(root) / f"eval_sigma{test_sigma}{tail}.json"
 
 
-# --- One training run -------------------------------------------------------------------------
-
+# --- A cell's training config and its files -------------------------------------------------
 def flag(name):
     """The command-line spelling of a config key, for error messages: env_steps -> --env-steps."""
     return "--" + name.replace("_", "-")
@@ -1495,22 +1526,6 @@ def config_diff(stored, wanted):
     return sorted(k for k in keys if stored.get(k) != wanted.get(k))
 
 
-def _torch_load(path):
-    """torch.load of our own files; a truncated or foreign file is one clear error."""
-    try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001  (zip, pickle and OS errors all mean the same here)
-        raise DmapError(f"{path} is corrupt or truncated ({type(e).__name__}): delete it and rerun "
-                        "(a checkpoint restarts its cell from scratch)") from None
-
-
-def save_torch_atomic(path, obj):
-    buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    write_atomic(path, buffer.getvalue())
-    return hashlib.sha256(buffer.getvalue()).hexdigest()
-
-
 def cell_status(d, cfg):
     """'done', 'resume' or 'new'; a stored config that differs from cfg is refused."""
     for name, stored in (("config.json", d / "config.json"), ("checkpoint.pt", d / "checkpoint.pt")):
@@ -1527,6 +1542,139 @@ def cell_status(d, cfg):
             return "done"
     return "resume" if (d / "checkpoint.pt").exists() else "new"
 
+
+@contextlib.contextmanager
+def cell_lock(d, log=print):
+    """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
+    import fcntl
+    created = [p for p in (d, *d.parents) if not p.exists()]   # what a refused run must not leave behind
+    d.mkdir(parents=True, exist_ok=True)
+    try:
+        with open(d / ".lock", "w") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                log(f"{d}: another process is training this cell, waiting for it")
+                fcntl.flock(f, fcntl.LOCK_EX)
+            yield
+    finally:
+        if created and [p.name for p in d.iterdir()] == [".lock"]:   # refused before it began: no trace
+            (d / ".lock").unlink()
+            with contextlib.suppress(OSError):   # another run may have begun in a parent meanwhile
+                for p in created:
+                    p.rmdir()
+
+
+def code_version():
+    """The git commit of dmap.py, and whether dmap.py differs from it, when a run (re)starts."""
+    try:
+        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10).stdout.strip() or None
+        dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", "dmap.py"],
+                                    capture_output=True, text=True, timeout=10).stdout.strip())
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = None, None
+    return {"git_commit": commit, "dmap_py_modified": dirty}
+
+
+def run_meta(cfg, code, extra):
+    """Versions, commit, host and budget of a run (meta.json). code: code_version() at the start
+    of each segment of the run, with its env step; a resumed run lists the later ones."""
+    import platform
+    first, *resumes = code
+    return {"profile": cfg["profile"], "git_commit": first["git_commit"],
+            "dmap_py_modified": first["dmap_py_modified"], **({"resumes": resumes} if resumes else {}),
+            "host": platform.node(), "cpu": platform.processor() or platform.machine(),
+            "versions": {"python": platform.python_version(), "torch": torch.__version__,
+                         "numpy": np.__version__, "gymnasium": gym.__version__,
+                         "pybullet": pybullet.getAPIVersion()},
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra}
+
+
+def finish_cell(d, cfg, actor, run, device, threads, **extra):
+    """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done)."""
+    sha = save_torch_atomic(d / "policy.pt", {"config": cfg, "actor": actor.state_dict()})
+    write_atomic(d / "config.json", json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+    write_atomic(d / "curve.csv", curve_csv(run["curve"]))
+    meta = run_meta(cfg, run["code"], {"env_steps": run["step"], "updates": run["updates"],
+                                       "wall_s": round(run["wall_s"], 1), "device": device, "threads": threads,
+                                       "policy_sha256": sha, **extra})
+    write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
+
+
+def check_policy_file(d):
+    """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps)."""
+    meta = read_json(d / "meta.json", "retrain the cell with --force")
+    try:
+        ok = hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() == meta["policy_sha256"]
+    except (OSError, KeyError, TypeError):
+        ok = False
+    if not ok:
+        raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
+                        "the cell with --force")
+
+
+def trained_dir(root, cell, profile=None):
+    """The directory of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are
+    trained, with `profile` when given, and intact; else None. Whether a cell must be retrained
+    for another config is train's question (cell_status), not this one."""
+    d = cell.source.dir(root)
+    try:
+        meta = json.loads((d / "meta.json").read_text())
+        check_policy_file(d)
+    except (OSError, ValueError, DmapError):
+        return None
+    return d if profile in (None, meta.get("profile")) else None
+
+
+def load_policy(d):
+    """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
+    d = Path(d)
+    for name in ("policy.pt", "meta.json"):
+        if not (d / name).exists():
+            raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
+    check_policy_file(d)
+    state = _torch_load(d / "policy.pt")
+    cfg = state["config"]
+    actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
+    actor.load_state_dict(state["actor"])
+    return actor.eval().requires_grad_(False), cfg
+
+
+def load_eval(path, env_name, test_sigma, field="returns"):
+    """(per-body values of `field`, profile) of one eval file, refused when its test set is no
+    longer ours; the values are None for a field the file lacks (speeds before they were kept)."""
+    try:
+        data = json.loads(Path(path).read_text())
+        values = None if field not in data else np.asarray(data[field], dtype=np.float64)
+        stored, profile = data["testset_sha256"], data["profile"]
+    except (ValueError, KeyError, TypeError) as e:
+        raise DmapError(f"{path} is corrupt ({e}): delete it and re-run `python dmap.py eval`") from None
+    if stored != load_testset(env_name, test_sigma)[1]:
+        raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
+                        "and re-run `python dmap.py eval`")
+    return values, profile
+
+
+def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None,
+                 field="returns"):
+    """{seed: per-body `field` (returns, speeds, ...)} of the seeds evaluated on the first n_bodies
+    test bodies (and trained with `profile`, when given: a table never mixes budgets)."""
+    found = {}
+    for seed in seeds:
+        path = Cell(env_name, arch, sigma, seed).eval_path(root, test_sigma, n_bodies)
+        if path.exists():
+            values, trained_with = load_eval(path, env_name, test_sigma, field)
+            if values is not None and len(values) == n_bodies and profile in (None, trained_with):
+                found[seed] = values
+    return found
+
+
+# =============================================================================================
+# 8. Training
+# Owns `train`: one resumable SAC run or RMA phase 2 that writes one cell (SPEC §4-5), its
+# checkpoints, signals and curves. Uses sections 1-7.
+# =============================================================================================
 
 def pick_device(device):
     if device == "auto":
@@ -1615,60 +1763,12 @@ def _set_rng_state(rng, state):
         torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def code_version():
-    """The git commit of dmap.py, and whether dmap.py differs from it, when a run (re)starts."""
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", "dmap.py"],
-                                    capture_output=True, text=True, timeout=10).stdout.strip())
-    except (OSError, subprocess.SubprocessError):
-        commit, dirty = None, None
-    return {"git_commit": commit, "dmap_py_modified": dirty}
-
-
-def run_meta(cfg, code, extra):
-    """Versions, commit, host and budget of a run (meta.json). code: code_version() at the start
-    of each segment of the run, with its env step; a resumed run lists the later ones."""
-    import platform
-    first, *resumes = code
-    return {"profile": cfg["profile"], "git_commit": first["git_commit"],
-            "dmap_py_modified": first["dmap_py_modified"], **({"resumes": resumes} if resumes else {}),
-            "host": platform.node(), "cpu": platform.processor() or platform.machine(),
-            "versions": {"python": platform.python_version(), "torch": torch.__version__,
-                         "numpy": np.__version__, "gymnasium": gym.__version__,
-                         "pybullet": pybullet.getAPIVersion()},
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra}
-
-
 def _progress(enabled, length, label):
     """A progress bar on a terminal; elsewhere (logs, pipes) the loop prints a line per curve row."""
     if not (enabled and sys.stderr.isatty()):
         return contextlib.nullcontext(None)
     return click.progressbar(length=length, label=label, show_eta=True, show_pos=True, file=sys.stderr,
                              item_show_func=lambda info: info)
-
-
-@contextlib.contextmanager
-def cell_lock(d, log=print):
-    """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
-    import fcntl
-    created = [p for p in (d, *d.parents) if not p.exists()]   # what a refused run must not leave behind
-    d.mkdir(parents=True, exist_ok=True)
-    try:
-        with open(d / ".lock", "w") as f:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                log(f"{d}: another process is training this cell, waiting for it")
-                fcntl.flock(f, fcntl.LOCK_EX)
-            yield
-    finally:
-        if created and [p.name for p in d.iterdir()] == [".lock"]:   # refused before it began: no trace
-            (d / ".lock").unlink()
-            with contextlib.suppress(OSError):   # another run may have begun in a parent meanwhile
-                for p in created:
-                    p.rmdir()
 
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
@@ -1894,89 +1994,13 @@ def _fit_adapter(actor, opt, data, cfg, stop):
     return total / len(slots)
 
 
-def finish_cell(d, cfg, actor, run, device, threads, **extra):
-    """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done)."""
-    sha = save_torch_atomic(d / "policy.pt", {"config": cfg, "actor": actor.state_dict()})
-    write_atomic(d / "config.json", json.dumps(cfg, indent=2, sort_keys=True) + "\n")
-    write_atomic(d / "curve.csv", curve_csv(run["curve"]))
-    meta = run_meta(cfg, run["code"], {"env_steps": run["step"], "updates": run["updates"],
-                                       "wall_s": round(run["wall_s"], 1), "device": device, "threads": threads,
-                                       "policy_sha256": sha, **extra})
-    write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
-
-
-def read_json(path, fix):
-    """A JSON file of ours; a truncated or edited one is one clear error that says `fix`."""
-    try:
-        return json.loads(Path(path).read_text())
-    except ValueError as e:
-        raise DmapError(f"{path} is corrupt ({e}): {fix}") from None
-
-
-def check_policy_file(d):
-    """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps)."""
-    meta = read_json(d / "meta.json", "retrain the cell with --force")
-    try:
-        ok = hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() == meta["policy_sha256"]
-    except (OSError, KeyError, TypeError):
-        ok = False
-    if not ok:
-        raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
-                        "the cell with --force")
-
-
-def trained_dir(root, cell, profile=None):
-    """The directory of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are
-    trained, with `profile` when given, and intact; else None. Whether a cell must be retrained
-    for another config is train's question (cell_status), not this one."""
-    d = cell.source.dir(root)
-    try:
-        meta = json.loads((d / "meta.json").read_text())
-        check_policy_file(d)
-    except (OSError, ValueError, DmapError):
-        return None
-    return d if profile in (None, meta.get("profile")) else None
-
-
-def load_policy(d):
-    """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
-    d = Path(d)
-    for name in ("policy.pt", "meta.json"):
-        if not (d / name).exists():
-            raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
-    check_policy_file(d)
-    state = _torch_load(d / "policy.pt")
-    cfg = state["config"]
-    actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
-    actor.load_state_dict(state["actor"])
-    return actor.eval().requires_grad_(False), cfg
-
-
 # =============================================================================================
-# 7. Evaluation, statistics and the grid
-# Owns the zero-shot evaluator, the eval files, mean +- SEM / paired t-test, and the reproduce
-# grid (plan, executors). Uses sections 1-6.
+# 9. Evaluation and statistics
+# Owns the zero-shot evaluator, the eval files and mean +- SEM / the paired t-test (SPEC §6).
+# Uses sections 1-8.
 # =============================================================================================
-
-
-
-def load_eval(path, env_name, test_sigma, field="returns"):
-    """(per-body values of `field`, profile) of one eval file, refused when its test set is no
-    longer ours; the values are None for a field the file lacks (speeds before they were kept)."""
-    try:
-        data = json.loads(Path(path).read_text())
-        values = None if field not in data else np.asarray(data[field], dtype=np.float64)
-        stored, profile = data["testset_sha256"], data["profile"]
-    except (ValueError, KeyError, TypeError) as e:
-        raise DmapError(f"{path} is corrupt ({e}): delete it and re-run `python dmap.py eval`") from None
-    if stored != load_testset(env_name, test_sigma)[1]:
-        raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
-                        "and re-run `python dmap.py eval`")
-    return values, profile
-
 
 # --- Zero-shot evaluation ---------------------------------------------------------------------
-
 EVAL_BATCH = 50  # bodies per policy call, padded: a body's actions never depend on its batch-mates
 EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial joint noise)
 
@@ -2071,20 +2095,6 @@ def _process_pool(jobs):
     return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"))
 
 
-def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None,
-                 field="returns"):
-    """{seed: per-body `field` (returns, speeds, ...)} of the seeds evaluated on the first n_bodies
-    test bodies (and trained with `profile`, when given: a table never mixes budgets)."""
-    found = {}
-    for seed in seeds:
-        path = Cell(env_name, arch, sigma, seed).eval_path(root, test_sigma, n_bodies)
-        if path.exists():
-            values, trained_with = load_eval(path, env_name, test_sigma, field)
-            if values is not None and len(values) == n_bodies and profile in (None, trained_with):
-                found[seed] = values
-    return found
-
-
 def mean_sem(per_seed):
     """Mean +- SEM over every (seed, body) episode."""
     x = np.concatenate(list(per_seed.values()))
@@ -2102,7 +2112,12 @@ def paired_p(per_seed_a, per_seed_b):
     return float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
 
 
-# --- The reproduce grid -----------------------------------------------------------------------
+# =============================================================================================
+# 10. The reproduce grid
+# Owns the plan of a grid (what is missing, what it costs) and its executors (local pool, Ray),
+# stopped as a whole by a signal. Uses sections 1-9.
+# =============================================================================================
+
 
 # Seconds per gradient update (batch 256, one thread) and per env step of one cell, measured on
 # this project's 2-core machine (`bench --what update`, `bench --what train`); estimates only.
@@ -2287,9 +2302,9 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
 
 
 # =============================================================================================
-# 8. Tables, figures and benchmarks
-# Owns every table and figure of the paper and the `bench` measurements. Uses sections 1-7;
-# a cell without results is shown missing, never invented.
+# 11. Tables
+# Owns every table of the paper (SPEC §7) as Markdown, LaTeX and CSV; a cell without results is
+# shown missing, never invented. Uses sections 1-10 and the paper's values (appendix).
 # =============================================================================================
 
 P_BOLD = 1e-3
@@ -2313,71 +2328,6 @@ GRID_TABLES = {  # label: (train sigma or None for IID, caption)
 }
 TABLES = tuple(PAIR_TABLES) + tuple(GRID_TABLES)
 FORMATS = ("md", "tex", "csv")
-
-
-# The paper's published mean ± SEM (its Tables 1-8), typed in once as data for --compare-paper.
-# One row per (env, train sigma, test sigma); columns in ALL_ARCH_ORDER.
-PAPER_RESULTS = """
-ant          0.1 0.1   2138±16   2240±11   1966±18    932±45   2148±16   2164±17
-ant          0.1 0.3   1124±26   1105±26   1004±22    479±26   1078±27   1034±28
-ant          0.1 0.5    604±17    579±18    536±16    289±15    598±16    572±19
-ant          0.1 0.7    145±30    129±30    139±28    162±16    154±30    169±26
-ant          0.3 0.1    2103±6    2051±7    2015±6    238±12    2124±5   1671±20
-ant          0.3 0.3   1700±17   1623±19   1542±19    251±11   1723±18   1270±20
-ant          0.3 0.5    924±22    856±22    833±20     227±9    900±24    796±18
-ant          0.3 0.7    306±32    228±33    230±32    185±12    261±30    283±28
-ant          0.5 0.1    1667±5    1477±5    1347±7    692±30    1665±6    358±13
-ant          0.5 0.3   1428±11   1280±11   1133±11    620±26   1454±11    444±14
-ant          0.5 0.5    966±16    960±14    881±12    481±20    974±18    391±14
-ant          0.5 0.7    409±27    504±22    364±31    273±21    479±21    236±20
-half_cheetah 0.1 0.1   2197±16   2261±11   1493±15   2278±10   2203±17   1633±25
-half_cheetah 0.1 0.3   1159±38   1369±38    877±36   1426±36    966±43    825±36
-half_cheetah 0.1 0.5    216±49    374±52    137±46    475±51    100±48    208±41
-half_cheetah 0.1 0.7   -307±45   -142±48   -205±44   -147±48   -375±44   -225±42
-half_cheetah 0.3 0.1   1795±11    1900±9   1578±15    1719±8    1824±9   1704±11
-half_cheetah 0.3 0.3   1402±27   1577±22   1132±29   1540±20   1469±24   1412±22
-half_cheetah 0.3 0.5    822±42   1033±38    552±42   1117±35    892±43    787±40
-half_cheetah 0.3 0.7    350±48    453±47    151±45    462±45    250±50    267±45
-half_cheetah 0.5 0.1    748±23    816±12    718±18    466±33    834±17     601±7
-half_cheetah 0.5 0.3    697±23    788±15    660±22    603±27    766±21     585±9
-half_cheetah 0.5 0.5    595±26    669±23    507±29    553±27    668±24    482±19
-half_cheetah 0.5 0.7    399±30    443±30    303±33    373±31    364±33    312±27
-walker       0.1 0.1   1750±28   1229±24    337±16   1060±42   1780±26   1909±17
-walker       0.1 0.3    877±37    666±25    283±15    504±31    622±34    900±37
-walker       0.1 0.5    318±26    265±19    153±13    211±20    226±20    354±27
-walker       0.1 0.7    165±20    140±15    114±12    113±14    106±14    165±19
-walker       0.3 0.1    906±22     943±9    482±15    574±19   1028±21    846±12
-walker       0.3 0.3    836±23    893±11    470±16    518±19    908±23    691±17
-walker       0.3 0.5    487±23    518±20    239±14    342±18    491±24    388±18
-walker       0.3 0.7    248±18    289±19    171±14    219±16    267±19    221±16
-walker       0.5 0.1    746±13     949±7    533±17    702±16    783±14    468±12
-walker       0.5 0.3    722±14    887±11    490±17    716±16    787±13    484±13
-walker       0.5 0.5    579±17    743±15    341±17    584±18    625±17    397±14
-walker       0.5 0.7    374±17    504±19    207±15    418±19    424±18    318±14
-hopper       0.1 0.1   1859±19   1842±18    984±33   1762±16   1859±18   1807±25
-hopper       0.1 0.3   1044±34    857±33    536±27    960±36    947±33    760±35
-hopper       0.1 0.5    356±24    308±23    216±20    310±29    417±25    303±22
-hopper       0.1 0.7    217±19    208±19    160±15    206±24    219±18    188±18
-hopper       0.3 0.1   1683±16   1676±14    729±25   1591±12   1618±16    1351±9
-hopper       0.3 0.3   1267±27   1316±24    748±23   1368±20   1296±26   1121±18
-hopper       0.3 0.5    532±28    729±30    456±23    672±29    666±29    562±23
-hopper       0.3 0.7    329±24    443±27    334±21    382±26    371±26    342±21
-hopper       0.5 0.1   1169±13    1109±5    612±19    1272±8   1224±13    1002±7
-hopper       0.5 0.3    961±18    1102±8    675±19   1161±14   1070±16   1036±12
-hopper       0.5 0.5    730±21    953±15    482±20   1017±18    919±18    863±19
-hopper       0.5 0.7    428±21    591±23    342±19    643±25    558±22    576±22
-"""
-
-
-def paper_results():
-    """{(env, train sigma, test sigma, arch): (mean, sem)} of the paper."""
-    out = {}
-    for line in PAPER_RESULTS.strip().splitlines():
-        env_name, train_sigma, test_sigma, *cells = line.split()
-        for arch, cell in zip(ALL_ARCH_ORDER, cells):
-            mean, sem = cell.split("±")
-            out[env_name, float(train_sigma), float(test_sigma), arch] = (float(mean), float(sem))
-    return out
 
 
 def _cell(results, n_seeds, paper=None, speeds=None):
@@ -2472,10 +2422,14 @@ def render_table(table, fmt):
     raise DmapError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
 
 
-# --- Figures ----------------------------------------------------------------------------------
+# =============================================================================================
+# 12. Figures
+# Owns the paper's figures (PNG + PDF) from cached cells; the analyses that need new episodes
+# run the trained policies. Uses sections 1-11.
+# =============================================================================================
+
 # Each figure reads cached cells only (training happens in `train` / `reproduce --train`); the
 # analyses that need new episodes (attention, UMAP, sweep, adaptation) run the trained policies.
-
 FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep", "adaptation", "bodies")
 NEEDS_ANT = ("limb_sweep",)   # the paper's single-limb sweep is of the Ant, whatever --envs says
 ARCH_COLORS = {"simple": "#7f7f7f", "oracle": "#1f77b4", "tcn": "#ff7f0e", "rma": "#9467bd", "dmap": "#2ca02c"}
@@ -2879,223 +2833,8 @@ FIGURE_FUNCS = {"curves": fig_curves, "intensity": fig_intensity, "normalised": 
                 "adaptation": fig_adaptation, "bodies": fig_bodies}
 
 
-# --- Benchmarks (python dmap.py bench): ratios measured side by side in one run ---------------
-
-def bench_env(steps=3000, block=500, n_resets=20):
-    """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
-    lines = []
-    for name in ENV_NAMES:
-        ours, stock = make_env(name, sigma=0.1), gym.make(STOCK_IDS[name])
-        acts = np.random.default_rng(0).uniform(-1, 1, (steps, ours.action_space.shape[0])).astype(np.float32)
-        envs = {"ours": ours, "stock": stock}
-        step_s, reset_s = {k: 0.0 for k in envs}, {k: 0.0 for k in envs}
-        for env in envs.values():
-            with _quiet_stdout():
-                env.reset(seed=0)
-        for start in range(0, steps, block):   # alternate blocks: both see the same machine noise
-            for key, env in envs.items():
-                for a in acts[start:start + block]:
-                    t0 = time.perf_counter()
-                    _, _, term, trunc, _ = env.step(a)
-                    step_s[key] += time.perf_counter() - t0
-                    if term or trunc:
-                        env.reset()
-        for _ in range(n_resets):              # every reset of ours builds a new body
-            for key, env in envs.items():
-                t0 = time.perf_counter()
-                env.reset()
-                reset_s[key] += time.perf_counter() - t0
-        rate = {k: steps / v for k, v in step_s.items()}
-        ms = {k: 1e3 * v / n_resets for k, v in reset_s.items()}
-        lines.append(f"env {name:12s} ours {rate['ours']:7.0f} steps/s  stock {rate['stock']:7.0f} steps/s  "
-                     f"ratio {rate['ours'] / rate['stock']:.2f} (target >= 0.85)  "
-                     f"reset {ms['ours']:.1f} ms (stock {ms['stock']:.1f} ms, target <= 10 ms)")
-        for env in envs.values():
-            env.close()
-    return lines
-
-
-def _timed(fn, min_seconds=1.0, warmup=2):
-    for _ in range(warmup):
-        fn()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < min_seconds:
-        fn()
-        n += 1
-    return n / (time.perf_counter() - t0)
-
-
-def matmul_gflops(n=512):
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
-
-
-BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3, "rma": 1.3}   # issue 15: bf16 update speed-up over fp32
-
-
-def bench_update(envs=("ant", "hopper"), batch_size=256):
-    """Updates/s, FLOPs per update and achieved GFLOP/s per arch, beside plain matmul GFLOP/s."""
-    from torch.utils.flop_counter import FlopCounterMode
-    peak = matmul_gflops()
-    lines = [f"matmul 512x512 fp32, {torch.get_num_threads()} thread(s): {peak:.1f} GFLOP/s"]
-    for env_name in envs:
-        batch = random_batch(env_name, batch_size)
-        for arch in ARCH_NETS:
-            sac = SAC(arch, env_name)
-            with FlopCounterMode(display=False) as counter:
-                sac.update(batch)
-            flops = counter.get_total_flops()
-            rate = _timed(lambda: sac.update(batch))
-            kernel_s, profiled_s = kernel_seconds(lambda: sac.update(batch))
-            lines.append(f"update {env_name:7s} {arch:7s} {rate:7.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
-                         f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%); "
-                         f"{kernel_s / profiled_s:4.0%} of the time in matmul/conv kernels, which run at "
-                         f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
-            if arch in ENCODER_ARCHS and native_bf16():
-                bf16 = SAC(arch, env_name, precision="bf16")
-                ratio = _timed(lambda: bf16.update(batch)) / rate
-                lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {ratio * rate:7.1f} updates/s = {ratio:.2f}x "
-                             f"fp32 (target >= {BF16_TARGETS[arch]}x)")
-    lines.append(bench_joint_controllers())
-    return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
-
-
-def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
-    """(updates/s, page faults per update) of n SAC updates in a new process."""
-    code = ("import json, resource, time, torch, dmap; dmap.init_process(); torch.set_num_threads(1); "
-            f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}); s.update(b); "
-            "f, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter(); "
-            f"[s.update(b) for _ in range({n})]; "
-            f"print(json.dumps([{n} / (time.perf_counter() - t), "
-            f"(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f) / {n}]))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
-                         env={**os.environ, "DMAP_MALLOC_DEFAULTS": "1" if malloc_defaults else "0"}).stdout
-    return json.loads(out.splitlines()[-1])
-
-
-def bench_allocator(env_name, arch):
-    """The same update in two fresh processes: glibc's malloc defaults vs keep_freed_memory()."""
-    (r0, f0), (r1, f1) = (update_in_fresh_process(env_name, arch, d) for d in (True, False))
-    return (f"allocator {env_name} {arch}: glibc defaults {r0:.1f} updates/s ({f0:.0f} page faults per update), "
-            f"freed memory kept {r1:.1f} updates/s ({f1:.0f}) -> {r1 / r0:.2f}x")
-
-
-FLOP_KERNELS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::mkldnn_convolution",
-                "aten::convolution_backward")
-
-
-def kernel_seconds(fn, n=5):
-    """Seconds per call of fn spent inside the kernels that do its FLOPs (matmuls, convs), and
-    the seconds per call of the same (profiled) calls.
-
-    FLOPs / these seconds is the rate the update would reach with no other op at all: the
-    ceiling that removing overhead can approach, set by the kernels themselves."""
-    fn()
-    with _quiet_stdout(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        wall_s = (time.perf_counter() - t0) / n
-    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in FLOP_KERNELS) / n / 1e6, wall_s
-
-
-def bench_joint_controllers(env_name="ant", batch_size=256):
-    """DMAP's N_A controllers as one bmm vs a Python loop of N_A separate MLPs (forward + backward)."""
-    n_s, n_a, _ = env_dims(env_name)
-    sizes = [n_s + n_a + N_V, 32, 32, 2]
-    grouped, loop = group_mlp(n_a, sizes), nn.ModuleList([mlp(sizes) for _ in range(n_a)])
-    x = torch.randn(n_a, batch_size, sizes[0])
-
-    def run_grouped():
-        grouped(x).sum().backward()
-
-    def run_loop():
-        torch.stack([net(x[j]) for j, net in enumerate(loop)]).sum().backward()
-    g, l = _timed(run_grouped), _timed(run_loop)
-    return (f"joint controllers {env_name} ({n_a} joints, batch {batch_size}): batched {g:.0f}/s, "
-            f"python loop {l:.0f}/s, speed-up {g / l:.1f}x (target >= 3x)")
-
-
-def bench_train(steps=3000, learning_starts=1000):
-    """Whole training runs on hopper: env steps/s of ours (simple, dmap) and of SB3's SAC."""
-    lines, ours = [], {}
-    with tempfile.TemporaryDirectory() as tmp:
-        # hopper samples by priority (the paper's setting); SB3 samples uniformly, hence the extra run
-        runs = [("simple", 1.0, True, "fp32"), ("simple", 0.1, True, "fp32"), ("simple", 1.0, False, "fp32")] + [
-            ("dmap", utd, True, p) for utd in (1.0, 0.25) for p in ("fp32", "bf16") if p == "fp32" or native_bf16()]
-        for arch, utd, prioritized, precision in runs:
-            cfg = train_config("hopper", arch, 0.1, 0, "quick", env_steps=steps, learning_starts=learning_starts,
-                               utd=utd, prioritized=prioritized, log_every=steps, checkpoint_every=10 * steps,
-                               precision=precision)
-            d = train(cfg, Path(tmp) / f"{arch}{utd}{prioritized}{precision}", device="cpu", threads=1,
-                      progress=False, log=lambda *_: None)
-            ours[arch, utd, prioritized, precision] = rate = steps / json.loads((d / "meta.json").read_text())["wall_s"]
-            versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32']:.2f}x fp32 (target >= 1.8x)"
-                      if precision == "bf16" else "")
-            lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {precision} {rate:6.0f} env steps/s "
-                         f"({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
-                         f"{cfg['num_envs']} env workers, updates from step {learning_starts}){versus}")
-    try:
-        from stable_baselines3 import SAC as SB3SAC
-    except ImportError:
-        return lines + ["stable-baselines3 is not installed (pip install stable-baselines3): no SB3 comparison"]
-    for utd in (1.0, 0.1):
-        model = SB3SAC("MlpPolicy", gym.make(GYM_IDS["hopper"], sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
-                       buffer_size=REPLAY_SIZE["hopper"], learning_starts=learning_starts,
-                       batch_size=SAC_HPARAMS["batch_size"], tau=SAC_HPARAMS["tau"], gamma=SAC_HPARAMS["gamma"],
-                       train_freq=round(1 / utd), gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
-                       seed=0, device="cpu")
-        t0 = time.perf_counter()
-        with _quiet_stdout():
-            model.learn(total_timesteps=steps)
-        rate = steps / (time.perf_counter() - t0)
-        versus = f"ours/SB3 = {ours['simple', utd, True, 'fp32'] / rate:.2f}x"
-        if utd == 1.0:
-            versus += f" (aim >= 1.5x), with uniform replay like SB3's {ours['simple', utd, False, 'fp32'] / rate:.2f}x"
-        lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
-    # At UTD 1 the update is most of a step, so its ratio roughly bounds the whole run's ratio.
-    sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
-    sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
-    ours_rate = _timed(lambda: sac.update(batch))
-    lines.append(f"update alone, hopper simple: ours SAC.update {ours_rate:.0f}/s (ready batch), SB3 train() "
-                 f"{sb3_rate:.0f}/s (with its uniform sampling) -> {ours_rate / sb3_rate:.2f}x")
-    return lines
-
-
-def bench_eval(env_name="half_cheetah", n_bodies=100, steps=1000):
-    """100 bodies x 1000 steps: the batched evaluator vs one body at a time (B = 1 policy calls).
-
-    Half Cheetah never terminates early, so both do exactly n_bodies x steps env steps."""
-    torch.manual_seed(0)
-    actor = build_nets("dmap", env_name)[0].eval().requires_grad_(False)
-    bodies = load_testset(env_name, 0.3)[0][:n_bodies]
-    t0 = time.perf_counter()
-    for i in range(0, n_bodies, EVAL_BATCH):
-        evaluate_bodies(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, i + EVAL_BATCH),
-                        max_episode_steps=steps)
-    batched = n_bodies * steps / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    for i in range(n_bodies):
-        evaluate_bodies(actor, env_name, bodies[i:i + 1], [i], batch=1, max_episode_steps=steps)
-    single = n_bodies * steps / (time.perf_counter() - t0)
-    return [f"eval {env_name} dmap, {n_bodies} bodies x {steps} steps, one process: batched {batched:.0f} env "
-            f"steps/s, one body at a time {single:.0f} env steps/s, ratio {batched / single:.2f}x (target >= 1.5x)"]
-
-
-def bench_grid_jobs(root):
-    """reproduce --train on the tiny smoke grid with --jobs 1 and --jobs 2 (wall clock)."""
-    cells = [("hopper", a, 0.3, k) for a in ("simple", "oracle") for k in (0, 1)]
-    wall = {}
-    for jobs in (1, 2):
-        t0 = time.perf_counter()
-        run_grid(Path(root) / f"jobs{jobs}", cells, "smoke", 3, jobs, True, log=lambda *_: None)
-        wall[jobs] = time.perf_counter() - t0
-    return [f"reproduce --train tiny smoke grid ({len(cells)} cells, 3 test bodies): --jobs 1 {wall[1]:.1f} s, "
-            f"--jobs 2 {wall[2]:.1f} s, speed-up {wall[1] / wall[2]:.2f}x (target >= 1.7x)"]
-
-
 # =============================================================================================
-# 9. Command line
+# 13. Command line
 # Owns the click commands; each one validates its input, then calls the sections above.
 # =============================================================================================
 
@@ -3405,6 +3144,291 @@ def describe(env_name):
                    f"reads {', '.join(actor.inputs)}; twin critic {n_params(critic):7d} params, "
                    f"reads {', '.join(critic.inputs)} + action")
     click.echo("dmap-ne: the dmap actor with every encoding e_j set to zero (no extra parameters)")
+
+
+# =============================================================================================
+# 14. Appendix: the paper's values and the benchmarks
+# Owns the paper's published numbers (data for --compare-paper) and the `bench` measurements:
+# ratios measured side by side in one run. Uses every section above.
+# =============================================================================================
+
+# The paper's published mean ± SEM (its Tables 1-8), typed in once as data for --compare-paper.
+# One row per (env, train sigma, test sigma); columns in ALL_ARCH_ORDER.
+PAPER_RESULTS = """
+ant          0.1 0.1   2138±16   2240±11   1966±18    932±45   2148±16   2164±17
+ant          0.1 0.3   1124±26   1105±26   1004±22    479±26   1078±27   1034±28
+ant          0.1 0.5    604±17    579±18    536±16    289±15    598±16    572±19
+ant          0.1 0.7    145±30    129±30    139±28    162±16    154±30    169±26
+ant          0.3 0.1    2103±6    2051±7    2015±6    238±12    2124±5   1671±20
+ant          0.3 0.3   1700±17   1623±19   1542±19    251±11   1723±18   1270±20
+ant          0.3 0.5    924±22    856±22    833±20     227±9    900±24    796±18
+ant          0.3 0.7    306±32    228±33    230±32    185±12    261±30    283±28
+ant          0.5 0.1    1667±5    1477±5    1347±7    692±30    1665±6    358±13
+ant          0.5 0.3   1428±11   1280±11   1133±11    620±26   1454±11    444±14
+ant          0.5 0.5    966±16    960±14    881±12    481±20    974±18    391±14
+ant          0.5 0.7    409±27    504±22    364±31    273±21    479±21    236±20
+half_cheetah 0.1 0.1   2197±16   2261±11   1493±15   2278±10   2203±17   1633±25
+half_cheetah 0.1 0.3   1159±38   1369±38    877±36   1426±36    966±43    825±36
+half_cheetah 0.1 0.5    216±49    374±52    137±46    475±51    100±48    208±41
+half_cheetah 0.1 0.7   -307±45   -142±48   -205±44   -147±48   -375±44   -225±42
+half_cheetah 0.3 0.1   1795±11    1900±9   1578±15    1719±8    1824±9   1704±11
+half_cheetah 0.3 0.3   1402±27   1577±22   1132±29   1540±20   1469±24   1412±22
+half_cheetah 0.3 0.5    822±42   1033±38    552±42   1117±35    892±43    787±40
+half_cheetah 0.3 0.7    350±48    453±47    151±45    462±45    250±50    267±45
+half_cheetah 0.5 0.1    748±23    816±12    718±18    466±33    834±17     601±7
+half_cheetah 0.5 0.3    697±23    788±15    660±22    603±27    766±21     585±9
+half_cheetah 0.5 0.5    595±26    669±23    507±29    553±27    668±24    482±19
+half_cheetah 0.5 0.7    399±30    443±30    303±33    373±31    364±33    312±27
+walker       0.1 0.1   1750±28   1229±24    337±16   1060±42   1780±26   1909±17
+walker       0.1 0.3    877±37    666±25    283±15    504±31    622±34    900±37
+walker       0.1 0.5    318±26    265±19    153±13    211±20    226±20    354±27
+walker       0.1 0.7    165±20    140±15    114±12    113±14    106±14    165±19
+walker       0.3 0.1    906±22     943±9    482±15    574±19   1028±21    846±12
+walker       0.3 0.3    836±23    893±11    470±16    518±19    908±23    691±17
+walker       0.3 0.5    487±23    518±20    239±14    342±18    491±24    388±18
+walker       0.3 0.7    248±18    289±19    171±14    219±16    267±19    221±16
+walker       0.5 0.1    746±13     949±7    533±17    702±16    783±14    468±12
+walker       0.5 0.3    722±14    887±11    490±17    716±16    787±13    484±13
+walker       0.5 0.5    579±17    743±15    341±17    584±18    625±17    397±14
+walker       0.5 0.7    374±17    504±19    207±15    418±19    424±18    318±14
+hopper       0.1 0.1   1859±19   1842±18    984±33   1762±16   1859±18   1807±25
+hopper       0.1 0.3   1044±34    857±33    536±27    960±36    947±33    760±35
+hopper       0.1 0.5    356±24    308±23    216±20    310±29    417±25    303±22
+hopper       0.1 0.7    217±19    208±19    160±15    206±24    219±18    188±18
+hopper       0.3 0.1   1683±16   1676±14    729±25   1591±12   1618±16    1351±9
+hopper       0.3 0.3   1267±27   1316±24    748±23   1368±20   1296±26   1121±18
+hopper       0.3 0.5    532±28    729±30    456±23    672±29    666±29    562±23
+hopper       0.3 0.7    329±24    443±27    334±21    382±26    371±26    342±21
+hopper       0.5 0.1   1169±13    1109±5    612±19    1272±8   1224±13    1002±7
+hopper       0.5 0.3    961±18    1102±8    675±19   1161±14   1070±16   1036±12
+hopper       0.5 0.5    730±21    953±15    482±20   1017±18    919±18    863±19
+hopper       0.5 0.7    428±21    591±23    342±19    643±25    558±22    576±22
+"""
+
+
+def paper_results():
+    """{(env, train sigma, test sigma, arch): (mean, sem)} of the paper."""
+    out = {}
+    for line in PAPER_RESULTS.strip().splitlines():
+        env_name, train_sigma, test_sigma, *cells = line.split()
+        for arch, cell in zip(ALL_ARCH_ORDER, cells):
+            mean, sem = cell.split("±")
+            out[env_name, float(train_sigma), float(test_sigma), arch] = (float(mean), float(sem))
+    return out
+
+
+# --- Benchmarks (python dmap.py bench): ratios measured side by side in one run ---------------
+def bench_env(steps=3000, block=500, n_resets=20):
+    """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
+    lines = []
+    for name in ENV_NAMES:
+        ours, stock = make_env(name, sigma=0.1), gym.make(STOCK_IDS[name])
+        acts = np.random.default_rng(0).uniform(-1, 1, (steps, ours.action_space.shape[0])).astype(np.float32)
+        envs = {"ours": ours, "stock": stock}
+        step_s, reset_s = {k: 0.0 for k in envs}, {k: 0.0 for k in envs}
+        for env in envs.values():
+            with _quiet_stdout():
+                env.reset(seed=0)
+        for start in range(0, steps, block):   # alternate blocks: both see the same machine noise
+            for key, env in envs.items():
+                for a in acts[start:start + block]:
+                    t0 = time.perf_counter()
+                    _, _, term, trunc, _ = env.step(a)
+                    step_s[key] += time.perf_counter() - t0
+                    if term or trunc:
+                        env.reset()
+        for _ in range(n_resets):              # every reset of ours builds a new body
+            for key, env in envs.items():
+                t0 = time.perf_counter()
+                env.reset()
+                reset_s[key] += time.perf_counter() - t0
+        rate = {k: steps / v for k, v in step_s.items()}
+        ms = {k: 1e3 * v / n_resets for k, v in reset_s.items()}
+        lines.append(f"env {name:12s} ours {rate['ours']:7.0f} steps/s  stock {rate['stock']:7.0f} steps/s  "
+                     f"ratio {rate['ours'] / rate['stock']:.2f} (target >= 0.85)  "
+                     f"reset {ms['ours']:.1f} ms (stock {ms['stock']:.1f} ms, target <= 10 ms)")
+        for env in envs.values():
+            env.close()
+    return lines
+
+
+def _timed(fn, min_seconds=1.0, warmup=2):
+    for _ in range(warmup):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < min_seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def matmul_gflops(n=512):
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
+
+
+BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3, "rma": 1.3}   # issue 15: bf16 update speed-up over fp32
+
+
+def bench_update(envs=("ant", "hopper"), batch_size=256):
+    """Updates/s, FLOPs per update and achieved GFLOP/s per arch, beside plain matmul GFLOP/s."""
+    from torch.utils.flop_counter import FlopCounterMode
+    peak = matmul_gflops()
+    lines = [f"matmul 512x512 fp32, {torch.get_num_threads()} thread(s): {peak:.1f} GFLOP/s"]
+    for env_name in envs:
+        batch = random_batch(env_name, batch_size)
+        for arch in ARCH_NETS:
+            sac = SAC(arch, env_name)
+            with FlopCounterMode(display=False) as counter:
+                sac.update(batch)
+            flops = counter.get_total_flops()
+            rate = _timed(lambda: sac.update(batch))
+            kernel_s, profiled_s = kernel_seconds(lambda: sac.update(batch))
+            lines.append(f"update {env_name:7s} {arch:7s} {rate:7.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
+                         f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%); "
+                         f"{kernel_s / profiled_s:4.0%} of the time in matmul/conv kernels, which run at "
+                         f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
+            if arch in ENCODER_ARCHS and native_bf16():
+                bf16 = SAC(arch, env_name, precision="bf16")
+                ratio = _timed(lambda: bf16.update(batch)) / rate
+                lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {ratio * rate:7.1f} updates/s = {ratio:.2f}x "
+                             f"fp32 (target >= {BF16_TARGETS[arch]}x)")
+    lines.append(bench_joint_controllers())
+    return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
+
+
+def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
+    """(updates/s, page faults per update) of n SAC updates in a new process."""
+    code = ("import json, resource, time, torch, dmap; dmap.init_process(); torch.set_num_threads(1); "
+            f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}); s.update(b); "
+            "f, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter(); "
+            f"[s.update(b) for _ in range({n})]; "
+            f"print(json.dumps([{n} / (time.perf_counter() - t), "
+            f"(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f) / {n}]))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                         env={**os.environ, "DMAP_MALLOC_DEFAULTS": "1" if malloc_defaults else "0"}).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+def bench_allocator(env_name, arch):
+    """The same update in two fresh processes: glibc's malloc defaults vs keep_freed_memory()."""
+    (r0, f0), (r1, f1) = (update_in_fresh_process(env_name, arch, d) for d in (True, False))
+    return (f"allocator {env_name} {arch}: glibc defaults {r0:.1f} updates/s ({f0:.0f} page faults per update), "
+            f"freed memory kept {r1:.1f} updates/s ({f1:.0f}) -> {r1 / r0:.2f}x")
+
+
+FLOP_KERNELS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::mkldnn_convolution",
+                "aten::convolution_backward")
+
+
+def kernel_seconds(fn, n=5):
+    """Seconds per call of fn spent inside the kernels that do its FLOPs (matmuls, convs), and
+    the seconds per call of the same (profiled) calls.
+
+    FLOPs / these seconds is the rate the update would reach with no other op at all: the
+    ceiling that removing overhead can approach, set by the kernels themselves."""
+    fn()
+    with _quiet_stdout(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        wall_s = (time.perf_counter() - t0) / n
+    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in FLOP_KERNELS) / n / 1e6, wall_s
+
+
+def bench_joint_controllers(env_name="ant", batch_size=256):
+    """DMAP's N_A controllers as one bmm vs a Python loop of N_A separate MLPs (forward + backward)."""
+    n_s, n_a, _ = env_dims(env_name)
+    sizes = [n_s + n_a + N_V, 32, 32, 2]
+    grouped, loop = group_mlp(n_a, sizes), nn.ModuleList([mlp(sizes) for _ in range(n_a)])
+    x = torch.randn(n_a, batch_size, sizes[0])
+
+    def run_grouped():
+        grouped(x).sum().backward()
+
+    def run_loop():
+        torch.stack([net(x[j]) for j, net in enumerate(loop)]).sum().backward()
+    g, l = _timed(run_grouped), _timed(run_loop)
+    return (f"joint controllers {env_name} ({n_a} joints, batch {batch_size}): batched {g:.0f}/s, "
+            f"python loop {l:.0f}/s, speed-up {g / l:.1f}x (target >= 3x)")
+
+
+def bench_train(steps=3000, learning_starts=1000):
+    """Whole training runs on hopper: env steps/s of ours (simple, dmap) and of SB3's SAC."""
+    lines, ours = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        # hopper samples by priority (the paper's setting); SB3 samples uniformly, hence the extra run
+        runs = [("simple", 1.0, True, "fp32"), ("simple", 0.1, True, "fp32"), ("simple", 1.0, False, "fp32")] + [
+            ("dmap", utd, True, p) for utd in (1.0, 0.25) for p in ("fp32", "bf16") if p == "fp32" or native_bf16()]
+        for arch, utd, prioritized, precision in runs:
+            cfg = train_config("hopper", arch, 0.1, 0, "quick", env_steps=steps, learning_starts=learning_starts,
+                               utd=utd, prioritized=prioritized, log_every=steps, checkpoint_every=10 * steps,
+                               precision=precision)
+            d = train(cfg, Path(tmp) / f"{arch}{utd}{prioritized}{precision}", device="cpu", threads=1,
+                      progress=False, log=lambda *_: None)
+            ours[arch, utd, prioritized, precision] = rate = steps / json.loads((d / "meta.json").read_text())["wall_s"]
+            versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32']:.2f}x fp32 (target >= 1.8x)"
+                      if precision == "bf16" else "")
+            lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {precision} {rate:6.0f} env steps/s "
+                         f"({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
+                         f"{cfg['num_envs']} env workers, updates from step {learning_starts}){versus}")
+    try:
+        from stable_baselines3 import SAC as SB3SAC
+    except ImportError:
+        return lines + ["stable-baselines3 is not installed (pip install stable-baselines3): no SB3 comparison"]
+    for utd in (1.0, 0.1):
+        model = SB3SAC("MlpPolicy", gym.make(GYM_IDS["hopper"], sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
+                       buffer_size=REPLAY_SIZE["hopper"], learning_starts=learning_starts,
+                       batch_size=SAC_HPARAMS["batch_size"], tau=SAC_HPARAMS["tau"], gamma=SAC_HPARAMS["gamma"],
+                       train_freq=round(1 / utd), gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
+                       seed=0, device="cpu")
+        t0 = time.perf_counter()
+        with _quiet_stdout():
+            model.learn(total_timesteps=steps)
+        rate = steps / (time.perf_counter() - t0)
+        versus = f"ours/SB3 = {ours['simple', utd, True, 'fp32'] / rate:.2f}x"
+        if utd == 1.0:
+            versus += f" (aim >= 1.5x), with uniform replay like SB3's {ours['simple', utd, False, 'fp32'] / rate:.2f}x"
+        lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
+    # At UTD 1 the update is most of a step, so its ratio roughly bounds the whole run's ratio.
+    sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
+    sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
+    ours_rate = _timed(lambda: sac.update(batch))
+    lines.append(f"update alone, hopper simple: ours SAC.update {ours_rate:.0f}/s (ready batch), SB3 train() "
+                 f"{sb3_rate:.0f}/s (with its uniform sampling) -> {ours_rate / sb3_rate:.2f}x")
+    return lines
+
+
+def bench_eval(env_name="half_cheetah", n_bodies=100, steps=1000):
+    """100 bodies x 1000 steps: the batched evaluator vs one body at a time (B = 1 policy calls).
+
+    Half Cheetah never terminates early, so both do exactly n_bodies x steps env steps."""
+    torch.manual_seed(0)
+    actor = build_nets("dmap", env_name)[0].eval().requires_grad_(False)
+    bodies = load_testset(env_name, 0.3)[0][:n_bodies]
+    t0 = time.perf_counter()
+    for i in range(0, n_bodies, EVAL_BATCH):
+        evaluate_bodies(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, i + EVAL_BATCH),
+                        max_episode_steps=steps)
+    batched = n_bodies * steps / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(n_bodies):
+        evaluate_bodies(actor, env_name, bodies[i:i + 1], [i], batch=1, max_episode_steps=steps)
+    single = n_bodies * steps / (time.perf_counter() - t0)
+    return [f"eval {env_name} dmap, {n_bodies} bodies x {steps} steps, one process: batched {batched:.0f} env "
+            f"steps/s, one body at a time {single:.0f} env steps/s, ratio {batched / single:.2f}x (target >= 1.5x)"]
+
+
+def bench_grid_jobs(root):
+    """reproduce --train on the tiny smoke grid with --jobs 1 and --jobs 2 (wall clock)."""
+    cells = [("hopper", a, 0.3, k) for a in ("simple", "oracle") for k in (0, 1)]
+    wall = {}
+    for jobs in (1, 2):
+        t0 = time.perf_counter()
+        run_grid(Path(root) / f"jobs{jobs}", cells, "smoke", 3, jobs, True, log=lambda *_: None)
+        wall[jobs] = time.perf_counter() - t0
+    return [f"reproduce --train tiny smoke grid ({len(cells)} cells, 3 test bodies): --jobs 1 {wall[1]:.1f} s, "
+            f"--jobs 2 {wall[2]:.1f} s, speed-up {wall[1] / wall[2]:.2f}x (target >= 1.7x)"]
 
 
 if __name__ == "__main__":

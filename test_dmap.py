@@ -692,7 +692,7 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
         time.sleep(0.02)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130 and "rerun the same command to resume" in err and "Traceback" not in err
+    assert proc.returncode == 143 and "rerun the same command to resume" in err and "Traceback" not in err
     ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
     step = ckpt["run"]["step"]
     assert 0 < step < 4000 and not (d / "meta.json").exists()
@@ -731,7 +731,7 @@ def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
     cfg = smoke_cfg(arch="rma", rma_rounds=8)
     code = (f"import sys, dmap\ncfg = dmap.train_config('hopper', 'rma', 0.1, 0, 'smoke', rma_rounds=8)\n"
             f"try:\n    dmap.train(cfg, {str(tmp_path)!r}, progress=False, log=print)\n"
-            f"except dmap.Interrupted:\n    sys.exit(130)")
+            f"except dmap.Interrupted as e:\n    sys.exit(128 + e.signum)")
     d = tmp_path / "hopper" / "rma" / "sigma0.1" / "seed0"
     proc = subprocess.Popen([sys.executable, "-c", code], cwd=os.path.dirname(dmap.__file__),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -740,7 +740,7 @@ def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
         time.sleep(0.02)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 143, err
     run = torch.load(d / "checkpoint.pt", weights_only=True)["run"]
     assert 1 <= run["round"] < 8 and not (d / "meta.json").exists()
     lines = []
