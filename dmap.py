@@ -1244,7 +1244,7 @@ class Replay:
         self.per_weights = check_choice("per_weights", per_weights, SAC_CHOICES["per_weights"])
         self.n_s, self.n_envs, self.cap, self.device = n_s, n_envs, capacity // n_envs, torch.device(device)
         if self.cap <= 2 * T:
-            raise DmapError(f"buffer_size {capacity} is too small for {n_envs} envs: give at least "
+            raise DmapError(f"--buffer-size {capacity} is too small for {n_envs} envs (--num-envs): give at least "
                             f"{(2 * T + 1) * n_envs}")
         shapes = {"pair": (n_s + n_a,), "next_state": (n_s,), "reward": (), "terminated": (),
                   "morphology": (n_p,), "k": ()}
