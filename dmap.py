@@ -753,7 +753,7 @@ def native_bf16(device_type="cpu"):
     """Whether this machine runs bf16 natively: AMX or AVX512-BF16 on the CPU (Linux's cpuinfo
     flags), or a CUDA GPU with bf16. Elsewhere bf16 is emulated and slower than fp32."""
     if device_type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported(including_emulation=False)
     try:
         flags = Path("/proc/cpuinfo").read_text()
     except OSError:
@@ -1479,8 +1479,9 @@ def check_positive(name, value, integer=True):
     return value
 
 
-def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
-    """Everything that determines a cell's result, validated (SPEC §8); None overrides are ignored."""
+def train_config(env_name, arch, sigma, seed, profile="quick", device="cpu", **overrides):
+    """Everything that determines a cell's result, validated (SPEC §8); None overrides are ignored.
+    `device` (the one the run trains on) decides the default precision."""
     check_env_name(env_name)
     if arch not in TRAINABLE:
         hint = ": it is a DMAP cell evaluated by `python dmap.py ablate`" if arch == "dmap-ne" else ""
@@ -1492,7 +1493,7 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
            "buffer_size": REPLAY_SIZE[env_name], "prioritized": PRIORITIZED[env_name], **SAC_HPARAMS,
            **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch == "rma" else {}),
            **({"attention": "formula"} if arch == "dmap" else {}),
-           "precision": default_precision(arch, "cuda" if torch.cuda.is_available() else "cpu")}
+           "precision": default_precision(arch, device)}
     unknown = {k for k, v in overrides.items() if v is not None} - set(cfg)
     if unknown:
         only = " (attention applies to dmap only)" if unknown == {"attention"} else ""
@@ -1511,6 +1512,9 @@ def train_config(env_name, arch, sigma, seed, profile="quick", **overrides):
         if key in cfg:
             check_choice(key, cfg[key], allowed)
     check_positive("adam_eps", cfg["adam_eps"], integer=False)
+    if cfg["precision"] == "bf16" and arch not in ENCODER_ARCHS:
+        raise DmapError(f"--precision bf16 applies to {', '.join(ENCODER_ARCHS)} (their history encoders); "
+                        f"{arch} has none")
     return cfg
 
 
@@ -1549,20 +1553,20 @@ def cell_lock(d, log=print):
     import fcntl
     created = [p for p in (d, *d.parents) if not p.exists()]   # what a refused run must not leave behind
     d.mkdir(parents=True, exist_ok=True)
-    try:
-        with open(d / ".lock", "w") as f:
-            try:
-                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            except BlockingIOError:
-                log(f"{d}: another process is training this cell, waiting for it")
-                fcntl.flock(f, fcntl.LOCK_EX)
+    with open(d / ".lock", "w") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            log(f"{d}: another process is training this cell, waiting for it")
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
             yield
-    finally:
-        if created and [p.name for p in d.iterdir()] == [".lock"]:   # refused before it began: no trace
-            (d / ".lock").unlink()
+        finally:   # refused before it began: no trace, removed while the lock is still held
             with contextlib.suppress(OSError):   # another run may have begun in a parent meanwhile
-                for p in created:
-                    p.rmdir()
+                if created and [p.name for p in d.iterdir()] == [".lock"]:
+                    (d / ".lock").unlink()
+                    for p in created:
+                        p.rmdir()
 
 
 def code_version():
@@ -1711,7 +1715,7 @@ def _stop_signals():
     def handler(signum, frame):
         flag["signal"] = signum
         for pid in flag["workers"]:
-            with contextlib.suppress(ProcessLookupError):
+            with contextlib.suppress(OSError):   # gone already, or its pid reused
                 os.kill(pid, signum)
     old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -1800,6 +1804,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
         replay.load_state_dict(ckpt["replay"])
         _set_rng_state(rng, ckpt["rng"])
         run = ckpt["run"]
+        run["recent"] = [r if isinstance(r, (tuple, list)) else (r, float("nan")) for r in run["recent"]]
         log(f"{d}: resuming at env step {run['step']} ({run['updates']} updates)")
     # the code that runs from here: meta.json names the commit the run started at, and resumes
     run.setdefault("code", []).append({"env_step": run["step"], **code_version()})
@@ -1903,7 +1908,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     oracle_cfg = {k: v for k, v in cfg.items() if not k.startswith("rma_")} | {
         "arch": "oracle", "precision": default_precision("oracle", device)}
     oracle_dir = Cell.of(cfg).needs.dir(root)
-    if cell_status(oracle_dir, oracle_cfg) != "done":
+    if trained_dir(root, Cell.of(cfg).needs, cfg["profile"]) is None:   # a trained one is used as it is
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
         train(oracle_cfg, root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
@@ -2161,7 +2166,7 @@ def cell_state(root, cell, profile, n_bodies):
 def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: None):
     """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it."""
     source = cell.source
-    if train_missing:
+    if train_missing and trained_dir(root, cell, profile) is None:   # a trained cell is evaluated as it is
         train(train_config(source.env, source.arch, source.sigma, source.seed, profile), root, device="cpu",
               threads=1, progress=False, log=log)
     evaluate_cell(root, cell, n_bodies=n_bodies, log=log)
@@ -2175,26 +2180,31 @@ def _fill_cell_task(args):
     """Pool worker: one cell; its error comes back as text, so the other cells go on. A signal
     (training checkpoints first) comes back as Interrupted, which stops the grid."""
     torch.set_num_threads(1)
-    previous = signal.signal(signal.SIGTERM, _raise_interrupted)   # training installs its own
+    # outside the training loop (which installs its own handlers) a signal stops the cell at once;
+    # a forked worker would otherwise keep the driver's handler and finish the cell
+    previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         fill_cell(*args)
         return None
-    except KeyboardInterrupt:
-        raise Interrupted(f"{args[1].label}: stopped by signal {signal.SIGINT}", signal.SIGINT) from None
     except Interrupted:
         raise
     except Exception as e:  # noqa: BLE001  (any failure of one cell is reported with its key)
         return f"{type(e).__name__}: {e}"
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def _outcome(fn, *args):
-    """fn(*args): None or an error text; an Interrupted (a signal) is returned, not raised."""
+    """fn(*args): None or an error text; an Interrupted (a signal) is returned, not raised, and
+    a worker that died (killed, out of memory) is that cell's error."""
+    from concurrent.futures.process import BrokenProcessPool
     try:
         return fn(*args)
     except Interrupted as e:
         return e
+    except BrokenProcessPool as e:
+        return f"BrokenProcessPool: its worker process died ({e})"
 
 
 def _local_map(tasks, jobs, stop):
@@ -2207,17 +2217,23 @@ def _local_map(tasks, jobs, stop):
                 yield t, _outcome(_fill_cell_task, t)
         return
     import concurrent.futures
+    queued, running = list(tasks), {}
     with _process_pool(min(jobs, len(tasks))) as pool:
-        futures = {pool.submit(_fill_cell_task, t): t for t in tasks}
-        stop["workers"] = [p.pid for p in pool._processes.values()]
         try:
-            for future in concurrent.futures.as_completed(futures):
-                if stop["signal"] is not None:
-                    for f in futures:
-                        f.cancel()
-                if not future.cancelled():
-                    yield futures[future], _outcome(future.result)
+            while queued or running:
+                # submit only what can run now: a pool would start ~2 x jobs + 1 queued cells at once,
+                # and those would miss a signal that came before they began
+                while queued and len(running) < jobs and stop["signal"] is None:
+                    task = queued.pop(0)
+                    running[pool.submit(_fill_cell_task, task)] = task
+                stop["workers"] = [p.pid for p in pool._processes.values()]
+                if not running:
+                    return
+                finished, _ = concurrent.futures.wait(running, return_when=concurrent.futures.FIRST_COMPLETED)
+                for future in finished:
+                    yield running.pop(future), _outcome(future.result)
         finally:
+            stop["workers"] = []
             pool.shutdown(cancel_futures=True)
 
 
@@ -2861,7 +2877,8 @@ def _list(text, cast, allowed=None, what="value"):
     for x in items:
         if cast is int:
             bounds = x.split("-")
-            if not (len(bounds) <= 2 and all(b.isdigit() for b in bounds)) or int(bounds[0]) > int(bounds[-1]):
+            if not (len(bounds) <= 2 and all(b.isascii() and b.isdigit() for b in bounds)) \
+                    or int(bounds[0]) > int(bounds[-1]):
                 raise DmapError(f"bad {what} {x!r}: give non-negative integers, a range like 0-4 or a list like 0,1,2")
             out += list(range(int(bounds[0]), int(bounds[-1]) + 1))
             continue
@@ -2874,7 +2891,7 @@ def _list(text, cast, allowed=None, what="value"):
         out.append(v)
     if not out:
         raise DmapError(f"empty list of {what}s")
-    return out
+    return list(dict.fromkeys(out))   # 0,0 or 0-2,1 would run a cell twice
 
 
 ARTIFACTS_OPTION = click.option("--artifacts", type=click.Path(file_okay=False), show_default=True,
@@ -2940,7 +2957,7 @@ def train_command(env_name, arch, sigma, seed, profile, device, threads, force, 
 
     Example: python dmap.py train --env hopper --arch dmap --sigma 0.3 --seed 0 --profile quick
     """
-    cfg = train_config(env_name, arch, sigma, seed, profile, **overrides)
+    cfg = train_config(env_name, arch, sigma, seed, profile, pick_device(device), **overrides)
     train(cfg, artifacts, device=device, threads=threads, force=force, log=click.echo)
 
 

@@ -777,6 +777,8 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
     assert "critic_loss" in dmap.config_diff(legacy, smoke_cfg())
     with pytest.raises(dmap.DmapError, match="attention applies to dmap only"):
         smoke_cfg(attention="released")
+    with pytest.raises(dmap.DmapError, match="--precision bf16 applies to tcn, rma, dmap"):
+        smoke_cfg(precision="bf16")
     with pytest.raises(dmap.DmapError, match="unknown critic_loss"):
         smoke_cfg(critic_loss="l1")
     rows = (d / "curve.csv").read_text().splitlines()
@@ -1028,6 +1030,21 @@ def test_ctrl_c_or_sigterm_stops_the_whole_grid_and_a_rerun_resumes(tmp_path, si
     assert len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/meta.json"))) == 6
 
 
+def _half_second_cell(task):
+    time.sleep(0.5)
+
+
+def test_a_stop_starts_no_queued_cell(monkeypatch):
+    """Only `jobs` cells are ever in flight: once a signal is seen, the queue is dropped."""
+    monkeypatch.setattr(dmap, "_fill_cell_task", _half_second_cell)
+    stop = {"signal": None, "workers": []}
+    seen = []
+    for task, outcome in dmap._local_map(list(range(8)), 2, stop):
+        seen.append(task)
+        stop["signal"] = signal.SIGINT            # as the driver's handler would
+    assert len(seen) == 2 and stop["workers"] == []
+
+
 def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
     pytest.importorskip("ray")
     local = run_cli(*TINY, "--artifacts", str(tmp_path / "local"))
@@ -1254,6 +1271,11 @@ def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_pa
                    "--bodies", "3", "--test-sigma", str(sigma), "--artifacts", str(tmp_path)).returncode == 0
     assert {p: p.read_bytes() for p in before} == before                # every committed file as it was
     assert dmap.Cell(env_name, arch, sigma, seed).eval_path(tmp_path, sigma, 3).exists()
+    # --train evaluates a cell trained with an older config as it is: no refusal, no retraining
+    out = run_cli("reproduce", "--train", "--bodies", "2", "--envs", env_name, "--archs", "simple", "--sigmas",
+                  str(sigma), "--seeds", "0", "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
+    assert out.returncode == 0 and "[1/1] " + dmap.Cell(env_name, "simple", sigma, 0).label + ": done" in out.stdout
+    assert {p: p.read_bytes() for p in before} == before
 
 
 def test_dockerfile_runs_the_readmes_install_line():
