@@ -89,6 +89,9 @@ RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "
 ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
 PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
 ENCODER_ARCHS = ("tcn", "rma", "dmap")
+# bf16 by default only where `bench --what update` measured a gain (dmap: 1.95x hopper, 2.5x ant);
+# tcn and rma measured 0.9-1.1x, so they stay fp32 unless --precision bf16 asks
+BF16_BY_DEFAULT = ("dmap",)
 # What a config written before a key existed meant (those cells were trained that way).
 LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
                  "time_limit": "bootstrap", "attention": "formula", "precision": "fp32"}
@@ -762,15 +765,17 @@ def native_bf16(device_type="cpu"):
 
 
 def default_precision(arch, device_type="cpu"):
-    """bf16 for the history encoders where the hardware has it (bench --what update measured the
-    gain there); fp32 for the archs without one (their MLPs are too small to gain)."""
-    return "bf16" if arch in ENCODER_ARCHS and native_bf16(device_type) else "fp32"
+    """bf16 for the archs whose bf16 encoder the bench measured faster, where the hardware has
+    native bf16; fp32 elsewhere."""
+    return "bf16" if arch in BF16_BY_DEFAULT and native_bf16(device_type) else "fp32"
 
 
 def precision_reason(arch, precision, device_type):
     """Why a run has this precision, for its log line."""
     if arch not in ENCODER_ARCHS:
         return "no history encoder to run in bf16"
+    if arch not in BF16_BY_DEFAULT and precision == "fp32":
+        return "bf16 measured no faster for this arch (bench --what update)"
     native = native_bf16(device_type)
     if precision == "bf16":
         return "native bf16 on this " + device_type if native else "asked for, but emulated on this " + device_type
@@ -2130,9 +2135,9 @@ EST_UPDATE_S = {"ant": {"simple": 0.011, "oracle": 0.012, "tcn": 0.016, "dmap": 
                 "half_cheetah": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
                 "walker": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
                 "hopper": {"simple": 0.009, "oracle": 0.010, "tcn": 0.012, "dmap": 0.040}}
-# bf16 encoders divide those update times (bench --what update, hopper and ant, 1 thread: dmap
-# 1.7-2.0x, tcn 1.2-1.9x); RMA's SAC phase is the fp32 Oracle's.
-EST_BF16_SPEEDUP = {"dmap": 1.7, "tcn": 1.2}
+# A bf16 encoder divides those update times (bench --what update, 1 thread: dmap 1.95x hopper,
+# 2.5x ant); RMA's SAC phase is the fp32 Oracle's.
+EST_BF16_SPEEDUP = {"dmap": 1.9}
 EST_STEP_S = 0.0007          # env step + acting, per env step of a trainer
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
@@ -2353,8 +2358,8 @@ def _cell(results, n_seeds, paper=None, speeds=None):
     if results:
         mean, sem = mean_sem(results)
         speed = float(np.median(np.concatenate(list(speeds.values())))) if speeds else None
-        gait = (f", speed {MISSING}" if speed is None else
-                f", {speed:.2f} m/s" + (f" {STANDING_MARK}" if speed < STANDING_SPEED else ""))
+        gait = (f", speed {MISSING}" if speed is None else   # + 0.0: no "-0.00"
+                f", {round(speed, 2) + 0.0:.2f} m/s" + (f" {STANDING_MARK}" if speed < STANDING_SPEED else ""))
         text = (f"{mean:.0f} ± {sem:.0f}{gait}"
                 + ("" if len(results) == n_seeds else f" ({len(results)}/{n_seeds} seeds)"))
     return text if paper is None else f"{text} (paper {paper[0]:.0f} ± {paper[1]:.0f})"
@@ -2547,6 +2552,9 @@ def fig_curves(ctx):
                 ax.fill_between(x, mean - sem, mean + sem, color=ARCH_COLORS[arch], alpha=0.25, lw=0)
             ax.set(title=f"{ENV_LABELS[e]}, σ = {sigma}", xlabel="env steps",
                    ylabel="training return" if column == "train_return" else "forward speed (m/s)")
+            if not ax.lines:
+                ax.text(0.5, 0.5, f"no {column} in these curve.csv files\n(trained before it was recorded)",
+                        ha="center", va="center", transform=ax.transAxes, color="0.4")
             legend(ax, loc="upper left")
     _require(missing, "learning curves")
     fig.suptitle(f"Learning curves, mean ± SEM over {len(ctx['seeds'])} seed(s), profile {ctx['profile']}")

@@ -794,12 +794,14 @@ def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_pat
         dmap.train(dmap.train_config("hopper", "dmap", 0.1, 0, "smoke", precision="fp32"), tmp_path,
                    progress=False, log=lambda *_: None)
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
-    cfg = dmap.train_config("hopper", "tcn", 0.1, 0, "smoke")
+    cfg = dmap.train_config("hopper", "dmap", 0.1, 1, "smoke")
     assert cfg["precision"] == "fp32"
     lines = []
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert "precision fp32 (this cpu has no native bf16" in lines[0]
-    assert dmap.train_config("hopper", "oracle", 0.1, 0, "smoke")["precision"] == "fp32"
+    monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": True)
+    assert [dmap.train_config("hopper", a, 0.1, 0, "smoke")["precision"] for a in ("oracle", "tcn", "dmap")] == \
+        ["fp32", "fp32", "bf16"]                                    # bf16 only where the bench measured a gain
 
 
 def test_threads_default_to_one_per_process():
