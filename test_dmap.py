@@ -726,6 +726,35 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     assert meta["resumes"] == [{"env_step": step, "git_commit": "newer", "dmap_py_modified": True}]
 
 
+def _process_group(pgid):
+    """The live processes of a process group (zombies are dead: a container's init may not reap them)."""
+    found = []
+    for p in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            state, _, group = open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[:3]
+        except OSError:
+            continue
+        if group == str(pgid) and state != "Z":
+            found.append(p)
+    return found
+
+
+def test_env_workers_die_with_a_killed_trainer_and_print_nothing(tmp_path):
+    args = [sys.executable, dmap.__file__, "train", "--env", "hopper", "--arch", "simple", "--profile", "smoke",
+            "--env-steps", "4000", "--artifacts", str(tmp_path)]
+    proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    d = tmp_path / "hopper" / "simple" / "sigma0.1" / "seed0"
+    deadline = time.time() + 120
+    while not (d / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    workers = [p for p in _process_group(proc.pid) if p != str(proc.pid)]
+    assert workers                                                     # the env workers are running
+    proc.kill()
+    _, err = proc.communicate(timeout=60)
+    time.sleep(1.0)
+    assert _process_group(proc.pid) == [] and "Traceback" not in err and "BrokenPipe" not in err
+
+
 def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
     dmap.train(smoke_cfg(arch="oracle"), tmp_path, progress=False, log=lambda *_: None)
     cfg = smoke_cfg(arch="rma", rma_rounds=8)
@@ -1002,9 +1031,7 @@ TINY = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simpl
         "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance", "--train"]
 
 
-def _process_group(pgid):
-    return [p for p in os.listdir("/proc") if p.isdigit() and os.path.exists(f"/proc/{p}/stat")
-            and open(f"/proc/{p}/stat").read().rsplit(")", 1)[1].split()[2] == str(pgid)]
+
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
