@@ -317,8 +317,6 @@ def test_history_is_zero_padded_and_oldest_first():
 # ---------------------------------------------------------------------------------------------
 
 
-
-
 def lin(a, b):
     return a * b + b
 
@@ -1029,9 +1027,6 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
 
 TINY = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simple,oracle", "--sigmas", "0.3",
         "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance", "--train"]
-
-
-
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
