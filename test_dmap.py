@@ -36,7 +36,7 @@ def run_cli(*args, **kw):
 
 
 # ---------------------------------------------------------------------------------------------
-# 2. Morphology and environments
+# 2-3. I/O helpers, morphology and environments
 # ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("env_name", ENVS)
@@ -290,7 +290,7 @@ def test_testset_missing_or_edited_is_refused(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------------------------
-# 3. History
+# 3. The history H(t)
 # ---------------------------------------------------------------------------------------------
 
 def test_history_is_zero_padded_and_oldest_first():
@@ -555,7 +555,7 @@ def test_freed_memory_is_reused_instead_of_page_faulting():
 
 
 # ---------------------------------------------------------------------------------------------
-# 6. Replay and training
+# 6-8. Replay, env workers, cells and training
 # ---------------------------------------------------------------------------------------------
 
 def test_replay_history_equals_the_online_history():
@@ -884,7 +884,7 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# 7. Evaluation, statistics and the reproduce grid
+# 9-10. Evaluation, statistics and the reproduce grid
 # ---------------------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -1102,7 +1102,7 @@ def test_two_drivers_on_one_artifacts_directory(tmp_path):
 
 
 # ---------------------------------------------------------------------------------------------
-# 8. Tables and 9. Command line
+# 11-14. Tables, figures, the command line and the appendix
 # ---------------------------------------------------------------------------------------------
 
 def test_help_lists_every_command_with_an_example():
