@@ -2702,24 +2702,33 @@ def _actors(ctx, env_name, arch, sigma, missing):
     return [load_policy(d)[0] for d in cells.values()] if not lost else []
 
 
+def _counted(ctx, what, items):
+    """The items, with a progress line (episodes done / total) about every 10 %."""
+    items = list(items)
+    every = max(1, len(items) // 10)
+    for i, item in enumerate(items, 1):
+        yield item
+        if i % every == 0 or i == len(items):
+            ctx.get("log", lambda *_: None)(f"    {what}: {i}/{len(items)} episodes")
+
+
 def fig_attention(ctx):
     """Mean attention K over time and IID test bodies (and seeds), one heatmap per env."""
     plt, sigma = _plt(), ctx["sigmas"][0]
-    fig, axes = plt.subplots(1, len(ctx["envs"]), figsize=(3.6 * len(ctx["envs"]), 5), squeeze=False)
     missing = []
+    actors = {e: _actors(ctx, e, "dmap", sigma, missing) for e in ctx["envs"]}
+    _require(missing, "attention heatmaps")   # before any episode runs
+    fig, axes = plt.subplots(1, len(ctx["envs"]), figsize=(3.6 * len(ctx["envs"]), 5), squeeze=False)
     for ax, e in zip(axes[0], ctx["envs"]):
-        actors = _actors(ctx, e, "dmap", sigma, missing)
-        if not actors:
-            continue
         bodies = load_testset(e, sigma)[0][:ctx["n_bodies"]]
+        runs = [(a, i, p) for a in actors[e] for i, p in enumerate(bodies)]
         K = np.mean([trace_episode(a, e, p, EVAL_SEED + i, ctx["episode_steps"])["K"].mean(0)
-                     for a in actors for i, p in enumerate(bodies)], axis=0)
+                     for a, i, p in _counted(ctx, f"attention {e}", runs)], axis=0)
         im = ax.imshow(K, aspect="auto", cmap="viridis")
         ax.set_yticks(range(K.shape[0]), STATE_NAMES[e] + tuple(f"a: {n}" for n in ACTION_NAMES[e]), fontsize=6)
         ax.set_xticks(range(K.shape[1]), ACTION_NAMES[e], rotation=60, ha="right", fontsize=6)
         ax.set_title(f"{ENV_LABELS[e]}, σ = {sigma}: mean K")
         fig.colorbar(im, ax=ax, fraction=0.05)
-    _require(missing, "attention heatmaps")
     return fig
 
 
@@ -2754,7 +2763,8 @@ def fig_umap(ctx):
     actors = _actors(ctx, e, "dmap", sigma, missing)
     _require(missing, "UMAP / tangling")
     bodies = load_testset(e, sigma)[0][:max(3, ctx["n_bodies"])]
-    traces = [trace_episode(actors[0], e, p, EVAL_SEED + i, ctx["episode_steps"]) for i, p in enumerate(bodies)]
+    traces = [trace_episode(actors[0], e, p, EVAL_SEED + i, ctx["episode_steps"])
+              for i, p in _counted(ctx, "umap", enumerate(bodies))]
     fig, axes = plt.subplots(1, 3, figsize=(10, 3))
     for ax, key, title in ((axes[0], "K", "attention K(t)"), (axes[1], "x", "inputs (s_t, a_t)")):
         series = [tr[key].reshape(len(tr[key]), -1) for tr in traces[:3]]
@@ -2820,9 +2830,10 @@ def fig_adaptation(ctx):
     fig, axes = plt.subplots(1, 2, figsize=(7.5, 2.8), sharey=True)
     for arch, arch_actors in actors.items():
         for ax, switch in ((axes[0], False), (axes[1], True)):
+            runs = [(a, i, p) for a in arch_actors for i, p in enumerate(bodies)]
             w = np.array([_windows(trace_episode(a, e, p, EVAL_SEED + i, steps, switch=(
                 steps // 2, bodies[(i + 1) % len(bodies)]) if switch else None)["speed"], n)
-                for a in arch_actors for i, p in enumerate(bodies)])
+                for a, i, p in _counted(ctx, f"adaptation {arch}{', switched' if switch else ''}", runs)])
             mean = np.nanmean(w, 0)
             t = WINDOW * (np.arange(n) + 0.5)
             ax.plot(t, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], marker="o", ms=2)
@@ -3108,7 +3119,7 @@ def figures(which, profile, envs, sigmas, seeds, n_bodies, episode_steps, sweep_
     """
     ctx = {"root": artifacts, "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
            "sigmas": _list(sigmas, float, SIGMAS_TRAIN, "sigma"), "seeds": _list(seeds, int, what="seed"),
-           "n_bodies": n_bodies, "episode_steps": episode_steps, "sweep_points": sweep_points}
+           "n_bodies": n_bodies, "episode_steps": episode_steps, "sweep_points": sweep_points, "log": click.echo}
     out = Path(out or Path(artifacts) / "figures")
     torch.set_num_threads(1)
     failed, names = [], _list(which, str, FIGURES, "figure")
