@@ -1612,7 +1612,8 @@ def finish_cell(d, cfg, actor, run, device, threads, **extra):
 
 
 def check_policy_file(d):
-    """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps)."""
+    """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps);
+    returns meta.json."""
     meta = read_json(d / "meta.json", "retrain the cell with --force")
     try:
         ok = hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() == meta["policy_sha256"]
@@ -1621,6 +1622,7 @@ def check_policy_file(d):
     if not ok:
         raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
+    return meta
 
 
 def trained_dir(root, cell, profile=None):
@@ -1629,9 +1631,8 @@ def trained_dir(root, cell, profile=None):
     for another config is train's question (cell_status), not this one."""
     d = cell.source.dir(root)
     try:
-        meta = json.loads((d / "meta.json").read_text())
-        check_policy_file(d)
-    except (OSError, ValueError, DmapError):
+        meta = check_policy_file(d)
+    except (OSError, DmapError):
         return None
     return d if profile in (None, meta.get("profile")) else None
 
