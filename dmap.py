@@ -1186,6 +1186,8 @@ class SumTree:
 
     Wide nodes keep the tree 3-4 levels deep for a million slots, so one batched find or set is
     a few dozen tensor ops rather than the ~130 of a binary tree (the ops, not the flops, cost).
+    A min tree of the same shape beside it gives the smallest positive priority in O(1) (RLlib's
+    MinSegmentTree), where a scan of every leaf took ~9 % of an Oracle update.
     """
     K = 64
 
@@ -1196,23 +1198,26 @@ class SumTree:
         self.n = n
         self.tree = torch.zeros(sum(sizes), dtype=torch.float64, device=device)
         self.levels = list(torch.split(self.tree, sizes))   # leaves first; views into one tensor
+        self.min_tree = torch.full((sum(sizes),), torch.inf, dtype=torch.float64, device=device)
+        self.mins = list(torch.split(self.min_tree, sizes))  # the same shape; 0 (empty) counts as inf
 
     def total(self):
         return self.levels[-1].cumsum(0)[-1]
 
     def min_positive(self):
         """The smallest priority of a sampleable slot (retired and empty slots hold 0)."""
-        leaves = self.levels[0]
-        return torch.where(leaves > 0, leaves, torch.inf).min()
+        return self.mins[-1].min()
 
     def leaves(self, idx):
         return self.levels[0][idx]
 
     def set(self, idx, value):
         self.levels[0][idx] = value
-        for below, level in zip(self.levels[:-1], self.levels[1:]):
+        self.mins[0][idx] = torch.where(value > 0, value, torch.inf)
+        for i in range(1, len(self.levels)):
             idx = idx // self.K
-            level[idx] = below.view(-1, self.K)[idx].cumsum(1)[:, -1]
+            self.levels[i][idx] = self.levels[i - 1].view(-1, self.K)[idx].cumsum(1)[:, -1]
+            self.mins[i][idx] = self.mins[i - 1].view(-1, self.K)[idx].amin(1)
 
     def find(self, u):
         """The leaf where the running sum of priorities passes u, never a zero-priority leaf."""
@@ -1262,7 +1267,7 @@ class Replay:
         self._pending = {}  # (stream, slot) -> priority, not yet in the tree
 
     def nbytes(self):
-        tree = 0 if self.tree is None else self.tree.tree.numel() * 8
+        tree = 0 if self.tree is None else (self.tree.tree.numel() + self.tree.min_tree.numel()) * 8
         return sum(v.numel() * v.element_size() for v in self.data.values()) + tree
 
     def add(self, state, action, reward, next_state, terminated, morphology, k):
@@ -1286,7 +1291,7 @@ class Replay:
             self.tree.set(slots, torch.tensor(list(self._pending.values()), dtype=torch.float64, device=self.device))
             self._pending = {}
 
-    def sample(self, batch_size):
+    def sample(self, batch_size, history=True):
         """(slots, batch, importance weights or None); uses torch's global RNG on the device."""
         self._flush()
         lo = max(0, self.n - self.cap + T)
@@ -1304,22 +1309,25 @@ class Replay:
             largest = (n * self.tree.min_positive() / total) ** -PER_BETA if self.per_weights == "buffer" \
                 else weights.max()
             weights = (weights / largest).float()
-        return slots, self.gather(slots), weights
+        return slots, self.gather(slots, history), weights
 
-    def gather(self, slots):
-        """The SAC batch (section 5) at these slots, histories included."""
+    def gather(self, slots, history=True):
+        """The SAC batch (section 5) at these slots; without `history` (Simple, Oracle) only the
+        previous pair is gathered, a 16th of the memory traffic."""
         e, j = slots // self.cap, slots % self.cap
-        d = torch.arange(T, -1, -1, device=self.device)                       # T..0 steps back
-        valid = d <= self.data["k"][e, j, None]                                 # (B, T + 1)
-        pairs = self.data["pair"][e[:, None], (j[:, None] - d) % self.cap]      # (B, T + 1, C)
+        back = T if history else 1
+        d = torch.arange(back, -1, -1, device=self.device)                    # back..0 steps back
+        valid = d <= self.data["k"][e, j, None]                                 # (B, back + 1)
+        pairs = self.data["pair"][e[:, None], (j[:, None] - d) % self.cap]      # (B, back + 1, C)
         pairs = torch.where(valid[..., None], pairs, 0.0)
         n_s, p = self.n_s, self.data["morphology"][e, j]
         action = pairs[:, -1, n_s:]
-        return {"obs": {"state": pairs[:, -1, :n_s], "prev_action": pairs[:, -2, n_s:],
-                        "history": pairs[:, :T].transpose(1, 2), "morphology": p},
-                "next_obs": {"state": self.data["next_state"][e, j], "prev_action": action,
-                             "history": pairs[:, 1:].transpose(1, 2), "morphology": p},
-                "action": action, "reward": self.data["reward"][e, j], "done": self.data["terminated"][e, j]}
+        obs = {"state": pairs[:, -1, :n_s], "prev_action": pairs[:, -2, n_s:], "morphology": p}
+        next_obs = {"state": self.data["next_state"][e, j], "prev_action": action, "morphology": p}
+        if history:
+            obs["history"], next_obs["history"] = pairs[:, :T].transpose(1, 2), pairs[:, 1:].transpose(1, 2)
+        return {"obs": obs, "next_obs": next_obs, "action": action,
+                "reward": self.data["reward"][e, j], "done": self.data["terminated"][e, j]}
 
     def update_priorities(self, slots, td):
         priority = (td.double() + PER_EPS) ** PER_ALPHA
@@ -1824,6 +1832,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                       time_limit=cfg["time_limit"])
     sums = {"n": 0, "critic_loss": 0.0, "actor_loss": 0.0}
     n_a = env_dims(cfg["env"])[1]
+    history = "history" in sac.actor.inputs + sac.critic.inputs
 
     def save_checkpoint():
         write_atomic(d / "curve.csv", curve_csv(run["curve"]))
@@ -1832,7 +1841,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
 
     def learn(n_updates):
         for _ in range(n_updates):
-            slots, batch, weights = replay.sample(cfg["batch_size"])
+            slots, batch, weights = replay.sample(cfg["batch_size"], history)
             losses, td = sac.update(batch, weights)
             if replay.tree is not None:
                 replay.update_priorities(slots, td)

@@ -624,8 +624,9 @@ def test_importance_weights_are_normalised_by_the_buffer_wide_largest():
 
 @pytest.mark.parametrize("n", [1, 64, 65, 4097, 300_000])
 def test_sum_tree_find_is_the_cumsum_search(n):
-    """The 64-ary tree picks what a search of the flat cumulative sum picks, and a draw at the
-    very top of the total (a rounding edge) still lands on the last nonzero leaf."""
+    """The 64-ary tree picks what a search of the flat cumulative sum picks, a draw at the very
+    top of the total (a rounding edge) still lands on the last nonzero leaf, and the min tree
+    follows the smallest positive leaf as slots are retired and written."""
     g = torch.Generator().manual_seed(n)
     p = torch.rand(n, dtype=torch.float64, generator=g) * (torch.rand(n, generator=g) > 0.3)
     p[0] = 0.5
@@ -635,6 +636,11 @@ def test_sum_tree_find_is_the_cumsum_search(n):
     u = torch.rand(5000, dtype=torch.float64, generator=g) * tree.total()
     assert torch.equal(tree.find(u), torch.searchsorted(p.cumsum(0), u, right=True))
     assert tree.find(tree.total()[None]).item() == p.nonzero()[-1].item()
+    assert tree.min_positive() == p[p > 0].min()
+    tree.set(torch.where(p > 0, p, torch.inf).argmin(keepdim=True), torch.zeros(1, dtype=torch.float64))  # retire the smallest
+    tree.set(torch.tensor([n - 1]), torch.tensor([0.25], dtype=torch.float64))
+    q = tree.leaves(torch.arange(n))
+    assert tree.min_positive() == q[q > 0].min()
     restored = dmap.SumTree(n, "cpu")
     restored.load_state_dict(tree.state_dict())
     assert torch.equal(restored.tree, tree.tree)
