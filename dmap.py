@@ -2025,11 +2025,26 @@ EVAL_BATCH = 50  # bodies per policy call, padded: a body's actions never depend
 EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial joint noise)
 
 
+def com_xy(env):
+    """The robot's centre of mass on the floor plane (link masses from PyBullet)."""
+    u = env.unwrapped
+    client, body = u._p, u.robot.objects[0]
+    links = list(range(client.getNumJoints(body)))
+    if getattr(u, "_masses", (None,))[0] != body:
+        u._masses = (body, np.array([client.getDynamicsInfo(body, j)[0] for j in [-1] + links]))
+    xyz = [client.getBasePositionAndOrientation(body)[0]] + [s[0] for s in client.getLinkStates(body, links)]
+    m = u._masses[1]
+    return (m[:, None] * np.array(xyz)[:, :2]).sum(0) / m.sum()
+
+
 def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_BATCH,
-                    max_episode_steps=MAX_EPISODE_STEPS):
-    """One deterministic episode, a = tanh(mean), per body; all bodies step together and share
-    one policy call per step, padded to `batch` rows. Returns {"returns", "lengths", "distances",
-    "speeds"}: arrays over the bodies; a distance (m) and speed (m/s) are the torso's at the end."""
+                    max_episode_steps=MAX_EPISODE_STEPS, trace=False, switch=None):
+    """One deterministic episode, a = tanh(mean), per body (body i resets with seed EVAL_SEED +
+    indices[i]); all bodies step together and share one policy call per step, padded to `batch`
+    rows. Returns {"returns", "lengths", "distances", "speeds"}: arrays over the bodies; a
+    distance (m) and speed (m/s) are the torso's at the end. With `trace`, also "traces": per
+    body, per step, K (DMAP), the (s_t, a_t) pair, the reward and the centre-of-mass speed (the
+    figures' analyses). `switch=(t, bodies2)`: body i becomes bodies2[i] at step t (set_morphology)."""
     n = len(bodies)
     if not 0 < n <= batch:
         raise DmapError(f"evaluate_bodies takes 1..{batch} bodies, got {n}")
@@ -2041,24 +2056,58 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
     padded = {key: torch.zeros((batch,) + value.shape) for key, value in obs[0].items()}
     returns, lengths, live = np.zeros(n), np.zeros(n, np.int64), np.ones(n, bool)
     distances, speeds = np.zeros(n), np.zeros(n)
+    traces = [{"K": [], "x": [], "reward": [], "speed": []} for _ in range(n)] if trace else None
+    pos = [com_xy(env) for env in envs] if trace else None
+    dt = envs[0].unwrapped.scene.dt
     kwargs = {"ablate": True} if ablate else {}
     try:
+        t = 0
         while live.any():
+            if switch is not None and t == switch[0]:
+                for i in np.flatnonzero(live):
+                    envs[i].unwrapped.set_morphology(switch[1][i])
+                    pos[i] = com_xy(envs[i])
+                morphology[:n] = torch.as_tensor(np.asarray(switch[1][:n]), dtype=torch.float32)
             for key in padded:
                 padded[key][:n] = torch.as_tensor(np.stack([o[key] for o in obs]))
             with torch.no_grad():
-                mean = actor(pick(dict(padded, morphology=morphology), actor), **kwargs)[0]
+                mean, _, extra = actor(pick(dict(padded, morphology=morphology), actor), **kwargs)
             action = torch.tanh(mean[:n]).numpy()
             for i in np.flatnonzero(live):
+                if trace:
+                    traces[i]["x"].append(np.concatenate([obs[i]["state"], action[i]]))
+                    if "K" in extra:
+                        traces[i]["K"].append(extra["K"][i].numpy())
                 obs[i], reward, terminated, truncated, info = envs[i].step(action[i])
                 returns[i] += reward
                 lengths[i] += 1
                 distances[i], speeds[i] = info["distance"], info["speed"]
                 live[i] = not (terminated or truncated)
+                if trace:
+                    new = com_xy(envs[i])
+                    traces[i]["speed"].append(float(np.linalg.norm(new - pos[i]) / dt))
+                    traces[i]["reward"].append(reward)
+                    pos[i] = new
+            t += 1
     finally:
         for env in envs:
             env.close()
-    return {"returns": returns, "lengths": lengths, "distances": distances, "speeds": speeds}
+    out = {"returns": returns, "lengths": lengths, "distances": distances, "speeds": speeds}
+    if trace:
+        out["traces"] = [{k: np.array(v) for k, v in tr.items()} for tr in traces]
+    return out
+
+
+def trace_bodies(actor, env_name, bodies, max_steps, switch_bodies=None):
+    """evaluate_bodies with traces over any number of bodies (in chunks of EVAL_BATCH): the list
+    of per-body traces; `switch_bodies[i]` replaces body i at max_steps // 2."""
+    traces = []
+    for i in range(0, len(bodies), EVAL_BATCH):
+        chunk = slice(i, i + EVAL_BATCH)
+        switch = None if switch_bodies is None else (max_steps // 2, switch_bodies[chunk])
+        traces += evaluate_bodies(actor, env_name, bodies[chunk], range(i, min(i + EVAL_BATCH, len(bodies))),
+                                  max_episode_steps=max_steps, trace=True, switch=switch)["traces"]
+    return traces
 
 
 def _eval_chunk(args):
@@ -2662,64 +2711,17 @@ def fig_normalised(ctx):
     return fig
 
 
-def com_xy(env):
-    """The robot's centre of mass on the floor plane (link masses from PyBullet)."""
-    u = env.unwrapped
-    client, body = u._p, u.robot.objects[0]
-    links = list(range(client.getNumJoints(body)))
-    if getattr(u, "_masses", (None,))[0] != body:
-        u._masses = (body, np.array([client.getDynamicsInfo(body, j)[0] for j in [-1] + links]))
-    xyz = [client.getBasePositionAndOrientation(body)[0]] + [s[0] for s in client.getLinkStates(body, links)]
-    m = u._masses[1]
-    return (m[:, None] * np.array(xyz)[:, :2]).sum(0) / m.sum()
-
-
-def trace_episode(actor, env_name, body, seed, max_steps, switch=None):
-    """One deterministic episode recording per step: K (DMAP), the (s, a) pair, reward and the
-    centre-of-mass speed; `switch=(t, p2)` calls set_morphology(p2) at step t."""
-    env = make_env(env_name, max_episode_steps=max_steps)
-    obs, _ = env.reset(seed=seed, options={"morphology": body})
-    morphology = torch.as_tensor(np.asarray(body, np.float32))[None]
-    out = {"K": [], "x": [], "reward": [], "speed": []}
-    dt = env.unwrapped.scene.dt
-    pos = com_xy(env)
-    for t in range(max_steps):
-        if switch is not None and t == switch[0]:
-            env.unwrapped.set_morphology(switch[1])
-            morphology = torch.as_tensor(np.asarray(switch[1], np.float32))[None]
-            pos = com_xy(env)
-        batch = {k: torch.as_tensor(v)[None] for k, v in obs.items()} | {"morphology": morphology}
-        with torch.no_grad():
-            mean, _, extra = actor(pick(batch, actor))
-        action = torch.tanh(mean[0]).numpy()
-        out["x"].append(np.concatenate([obs["state"], action]))
-        if "K" in extra:
-            out["K"].append(extra["K"][0].numpy())
-        obs, reward, terminated, truncated, _ = env.step(action)
-        new = com_xy(env)
-        out["speed"].append(float(np.linalg.norm(new - pos) / dt))
-        out["reward"].append(reward)
-        pos = new
-        if terminated or truncated:
-            break
-    env.close()
-    return {k: np.array(v) for k, v in out.items()}
-
-
 def _actors(ctx, env_name, arch, sigma, missing):
     cells, lost = _trained(ctx, env_name, arch, sigma)
     missing += lost
     return [load_policy(d)[0] for d in cells.values()] if not lost else []
 
 
-def _counted(ctx, what, items):
-    """The items, with a progress line (episodes done / total) about every 10 %."""
-    items = list(items)
-    every = max(1, len(items) // 10)
-    for i, item in enumerate(items, 1):
-        yield item
-        if i % every == 0 or i == len(items):
-            ctx.get("log", lambda *_: None)(f"    {what}: {i}/{len(items)} episodes")
+def _counted(ctx, what, actors, episodes_each):
+    """The actors, with a progress line (episodes done / total) after each one's batch of episodes."""
+    for i, actor in enumerate(actors, 1):
+        yield actor
+        ctx.get("log", lambda *_: None)(f"    {what}: {i * episodes_each}/{len(actors) * episodes_each} episodes")
 
 
 def fig_attention(ctx):
@@ -2731,9 +2733,8 @@ def fig_attention(ctx):
     fig, axes = plt.subplots(1, len(ctx["envs"]), figsize=(3.6 * len(ctx["envs"]), 5), squeeze=False)
     for ax, e in zip(axes[0], ctx["envs"]):
         bodies = load_testset(e, sigma)[0][:ctx["n_bodies"]]
-        runs = [(a, i, p) for a in actors[e] for i, p in enumerate(bodies)]
-        K = np.mean([trace_episode(a, e, p, EVAL_SEED + i, ctx["episode_steps"])["K"].mean(0)
-                     for a, i, p in _counted(ctx, f"attention {e}", runs)], axis=0)
+        K = np.mean([tr["K"].mean(0) for a in _counted(ctx, f"attention {e}", actors[e], len(bodies))
+                     for tr in trace_bodies(a, e, bodies, ctx["episode_steps"])], axis=0)
         im = ax.imshow(K, aspect="auto", cmap="viridis")
         ax.set_yticks(range(K.shape[0]), STATE_NAMES[e] + tuple(f"a: {n}" for n in ACTION_NAMES[e]), fontsize=6)
         ax.set_xticks(range(K.shape[1]), ACTION_NAMES[e], rotation=60, ha="right", fontsize=6)
@@ -2773,8 +2774,8 @@ def fig_umap(ctx):
     actors = _actors(ctx, e, "dmap", sigma, missing)
     _require(missing, "UMAP / tangling")
     bodies = load_testset(e, sigma)[0][:max(3, ctx["n_bodies"])]
-    traces = [trace_episode(actors[0], e, p, EVAL_SEED + i, ctx["episode_steps"])
-              for i, p in _counted(ctx, "umap", enumerate(bodies))]
+    traces = trace_bodies(actors[0], e, bodies, ctx["episode_steps"])
+    ctx.get("log", lambda *_: None)(f"    umap: {len(traces)}/{len(traces)} episodes")
     fig, axes = plt.subplots(1, 3, figsize=(10, 3))
     for ax, key, title in ((axes[0], "K", "attention K(t)"), (axes[1], "x", "inputs (s_t, a_t)")):
         series = [tr[key].reshape(len(tr[key]), -1) for tr in traces[:3]]
@@ -2840,10 +2841,9 @@ def fig_adaptation(ctx):
     fig, axes = plt.subplots(1, 2, figsize=(7.5, 2.8), sharey=True)
     for arch, arch_actors in actors.items():
         for ax, switch in ((axes[0], False), (axes[1], True)):
-            runs = [(a, i, p) for a in arch_actors for i, p in enumerate(bodies)]
-            w = np.array([_windows(trace_episode(a, e, p, EVAL_SEED + i, steps, switch=(
-                steps // 2, bodies[(i + 1) % len(bodies)]) if switch else None)["speed"], n)
-                for a, i, p in _counted(ctx, f"adaptation {arch}{', switched' if switch else ''}", runs)])
+            label = f"adaptation {arch}{', switched' if switch else ''}"
+            w = np.array([_windows(tr["speed"], n) for a in _counted(ctx, label, arch_actors, len(bodies))
+                          for tr in trace_bodies(a, e, bodies, steps, np.roll(bodies, -1, 0) if switch else None)])
             mean = np.nanmean(w, 0)
             t = WINDOW * (np.arange(n) + 0.5)
             ax.plot(t, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], marker="o", ms=2)

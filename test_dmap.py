@@ -911,6 +911,22 @@ def test_a_body_is_evaluated_the_same_alone_or_in_a_batch(trained_cells):
         assert together[key][1] == alone[key][0], key
 
 
+def test_traces_come_from_the_same_batched_episodes_as_eval(trained_cells):
+    """The figures' traces are eval's episodes: same returns, a step per trace row, K per step;
+    with a mid-episode switch, the half before it is the unswitched episode."""
+    actor, _ = dmap.load_policy(dmap.Cell("hopper", "dmap", 0.3, 0).dir(trained_cells))
+    bodies = dmap.load_testset("hopper", 0.3)[0][:3]
+    plain = dmap.evaluate_bodies(actor, "hopper", bodies, range(3), max_episode_steps=80)
+    traced = dmap.evaluate_bodies(actor, "hopper", bodies, range(3), max_episode_steps=80, trace=True)
+    assert np.array_equal(plain["returns"], traced["returns"])
+    n_s, n_a, _ = dmap.env_dims("hopper")
+    for tr, ret, length in zip(traced["traces"], plain["returns"], plain["lengths"]):
+        assert tr["reward"].sum() == pytest.approx(ret) and len(tr["speed"]) == length
+        assert tr["x"].shape == (length, n_s + n_a) and tr["K"].shape == (length, n_s + n_a, n_a)
+    switched = dmap.trace_bodies(actor, "hopper", bodies, 80, switch_bodies=bodies[::-1])
+    assert len(switched) == 3 and all(np.array_equal(s["reward"][:40], tr["reward"][:40])
+                                      for s, tr in zip(switched, traced["traces"]) if len(tr["reward"]) >= 40)
+
 def test_a_policy_that_does_nothing_has_speed_zero():
     class Still(torch.nn.Module):
         inputs = ("state",)
