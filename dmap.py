@@ -1363,16 +1363,21 @@ def init_process(env_worker_start="fork"):
     return PROCESS
 
 
-def _worker_env(env_name, sigma, max_episode_steps):
-    """Runs in each worker process. Ctrl-C or SIGTERM to the process group reaches only the trainer,
-    which checkpoints and closes us; if the trainer dies (SIGKILL), Linux kills us with it, at
-    once and silently, instead of our failing on its broken pipe."""
+def _die_with_parent():
+    """A worker process (env or eval): Ctrl-C or SIGTERM to the process group is the parent's to
+    handle (it checkpoints and closes us); if the parent dies (SIGKILL), Linux kills us with it,
+    at once and silently, instead of our failing on its broken pipe."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     if sys.platform == "linux":
         import ctypes
         PR_SET_PDEATHSIG = 1
         ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _worker_env(env_name, sigma, max_episode_steps):
+    """Runs in each env worker process."""
+    _die_with_parent()
     return make_env(env_name, sigma, max_episode_steps=max_episode_steps)
 
 
@@ -2136,11 +2141,8 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
         bodies = bodies[:n_bodies]
         chunks = [(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, min(i + EVAL_BATCH, len(bodies))),
                    arch == "dmap-ne") for i in range(0, len(bodies), EVAL_BATCH)]
-        if jobs == 1 or len(chunks) == 1:
-            results = [_eval_chunk(c) for c in chunks]
-        else:
-            with _process_pool(min(jobs, len(chunks))) as pool:
-                results = list(pool.map(_eval_chunk, chunks))
+        with _stopped_by_signals(f"eval of {cell.label}"):
+            results = _map_chunks(_eval_chunk, chunks, jobs)
         out = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
         returns = out["returns"]
         write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": cell.sigma, "seed": cell.seed,
@@ -2156,12 +2158,44 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
     return written
 
 
-def _process_pool(jobs):
+def _process_pool(jobs, initializer=None):
     """Forked workers (instant start, as torch's DataLoader does): the parent has only run torch
     single-threaded, so no thread pool is copied half-way."""
     import concurrent.futures
     import multiprocessing
-    return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"))
+    return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"),
+                                                  initializer=initializer)
+
+
+@contextlib.contextmanager
+def _stopped_by_signals(what):
+    """SIGINT/SIGTERM raise Interrupted at once (nothing to checkpoint: written files are kept)."""
+    def handler(signum, frame):
+        raise Interrupted(f"{what}: stopped by signal {signum}; what was written is kept, rerun the same "
+                          "command to do the rest", signum)
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _map_chunks(fn, chunks, jobs):
+    """fn over the chunks, in `jobs` eval workers; a stop kills the workers (their chunks are
+    thrown away: an eval file is written whole or not at all)."""
+    if jobs == 1 or len(chunks) == 1:
+        return [fn(c) for c in chunks]
+    pool = _process_pool(min(jobs, len(chunks)), initializer=_die_with_parent)
+    try:
+        results = list(pool.map(fn, chunks))
+    except BaseException:
+        for p in list(pool._processes.values()):
+            p.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+    return results
 
 
 def mean_sem(per_seed):
@@ -2236,27 +2270,20 @@ def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: 
     evaluate_cell(root, cell, n_bodies=n_bodies, log=log)
 
 
-def _raise_interrupted(signum, frame):
-    raise Interrupted(f"stopped by signal {signum}", signum)
-
-
 def _fill_cell_task(args):
     """Pool worker: one cell; its error comes back as text, so the other cells go on. A signal
     (training checkpoints first) comes back as Interrupted, which stops the grid."""
     torch.set_num_threads(1)
     # outside the training loop (which installs its own handlers) a signal stops the cell at once;
     # a forked worker would otherwise keep the driver's handler and finish the cell
-    previous = {s: signal.signal(s, _raise_interrupted) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        fill_cell(*args)
+        with _stopped_by_signals(args[1].label):
+            fill_cell(*args)
         return None
     except Interrupted:
         raise
     except Exception as e:  # noqa: BLE001  (any failure of one cell is reported with its key)
         return f"{type(e).__name__}: {e}"
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
 
 
 def _outcome(fn, *args):

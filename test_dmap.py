@@ -1076,6 +1076,26 @@ def test_ctrl_c_or_sigterm_stops_the_whole_grid_and_a_rerun_resumes(tmp_path, si
     assert len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/meta.json"))) == 6
 
 
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_ctrl_c_or_sigterm_stops_eval_jobs_with_no_worker_left(tmp_path, signum):
+    """Ant episodes run their 1000 steps, so a 2-worker eval is still busy when the signal comes."""
+    dmap.train(dmap.train_config("ant", "simple", 0.1, 0, "smoke"), tmp_path, progress=False, log=lambda *_: None)
+    args = [sys.executable, dmap.__file__, "eval", "--env", "ant", "--arch", "simple", "--sigma", "0.1",
+            "--test-sigma", "0.1", "--jobs", "2", "--artifacts", str(tmp_path)]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 60
+    while len(_process_group(p.pid)) < 3 and time.time() < deadline:   # the driver and its 2 workers
+        time.sleep(0.2)
+    time.sleep(1.0)
+    os.killpg(p.pid, signum) if signum == signal.SIGINT else p.send_signal(signum)
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 128 + signum, (stdout, stderr)
+    assert "stopped by signal" in stderr and "Traceback" not in stderr + stdout
+    time.sleep(0.5)
+    assert _process_group(p.pid) == []
+    assert not dmap.Cell("ant", "simple", 0.1, 0).eval_path(tmp_path, 0.1).exists()
+
+
 def _half_second_cell(task):
     time.sleep(0.5)
 
