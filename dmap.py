@@ -1110,6 +1110,18 @@ class SAC:
         self.actor_opt, self.critic_opt = adam(trainable), adam(self.critic.parameters())
         self.alpha_opt = adam([self.log_alpha])
 
+    def state_dict(self):
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "critic_target": self.critic_target.state_dict(), "log_alpha": self.log_alpha.detach().cpu(),
+                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
+                "alpha_opt": self.alpha_opt.state_dict()}
+
+    def load_state_dict(self, state):
+        for key in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
+            getattr(self, key).load_state_dict(state[key])
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+
     def critic_loss(self, batch, weights=None):
         """Clipped double-Q TD loss, summed over the twins; returns it and |TD| per sample (the new
         PER priorities: the twins' mean or max)."""
@@ -1375,9 +1387,11 @@ def _die_with_parent():
         ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
 
 
-def _worker_env(env_name, sigma, max_episode_steps):
-    """Runs in each env worker process."""
-    _die_with_parent()
+def _worker_env(env_name, sigma, max_episode_steps, trainer_pid):
+    """Runs in each env worker process, and once in the trainer itself: AsyncVectorEnv builds a
+    dummy env there for its spaces, and the trainer must keep its signals and its own life."""
+    if os.getpid() != trainer_pid:
+        _die_with_parent()
     return make_env(env_name, sigma, max_episode_steps=max_episode_steps)
 
 
@@ -1387,7 +1401,7 @@ class Rollout:
 
     def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS, time_limit="bootstrap"):
         self.limit_is_terminal = check_choice("time_limit", time_limit, SAC_CHOICES["time_limit"]) == "terminal"
-        fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps)] * n_envs
+        fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps, os.getpid())] * n_envs
         self.envs = gym.vector.AsyncVectorEnv(fns, context=PROCESS["env_worker_start"],
                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         self.obs, info = self.envs.reset(seed=seed)
@@ -1614,13 +1628,13 @@ def run_meta(cfg, code, extra):
 
 
 def finish_cell(d, cfg, actor, run, device, threads, **extra):
-    """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done)."""
+    """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done);
+    run: the RunState of section 8."""
     sha = save_torch_atomic(d / "policy.pt", {"config": cfg, "actor": actor.state_dict()})
     write_atomic(d / "config.json", json.dumps(cfg, indent=2, sort_keys=True) + "\n")
-    write_atomic(d / "curve.csv", curve_csv(run["curve"]))
-    meta = run_meta(cfg, run["code"], {"env_steps": run["step"], "updates": run["updates"],
-                                       "wall_s": round(run["wall_s"], 1), "device": device, "threads": threads,
-                                       "policy_sha256": sha, **extra})
+    write_atomic(d / "curve.csv", curve_csv(run.curve))
+    meta = run_meta(cfg, run.code, {"env_steps": run.step, "updates": run.updates, "wall_s": round(run.wall_s, 1),
+                                    "device": device, "threads": threads, "policy_sha256": sha, **extra})
     write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
 
 
@@ -1756,34 +1770,106 @@ def curve_csv(rows):
     return "\n".join(lines) + "\n"
 
 
-def _sac_state(sac):
-    return {"actor": sac.actor.state_dict(), "critic": sac.critic.state_dict(),
-            "critic_target": sac.critic_target.state_dict(), "log_alpha": sac.log_alpha.detach().cpu(),
-            "actor_opt": sac.actor_opt.state_dict(), "critic_opt": sac.critic_opt.state_dict(),
-            "alpha_opt": sac.alpha_opt.state_dict()}
+class RNG:
+    """torch's generators and, if given, a numpy generator: one part of a checkpoint."""
+
+    def __init__(self, numpy_rng=None):
+        self.numpy = numpy_rng
+
+    def state_dict(self):
+        state = {"torch": torch.get_rng_state()}
+        if self.numpy is not None:
+            state["numpy"] = self.numpy.bit_generator.state
+        if torch.cuda.is_available():
+            state["cuda"] = torch.cuda.get_rng_state_all()
+        return state
+
+    def load_state_dict(self, state):
+        torch.set_rng_state(state["torch"])
+        if self.numpy is not None:
+            self.numpy.bit_generator.state = state["numpy"]
+        if "cuda" in state and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(state["cuda"])
 
 
-def _load_sac_state(sac, state):
-    for key in ("actor", "critic", "critic_target", "actor_opt", "critic_opt", "alpha_opt"):
-        getattr(sac, key).load_state_dict(state[key])
-    with torch.no_grad():
-        sac.log_alpha.copy_(state["log_alpha"])
+@dataclasses.dataclass
+class RunState:
+    """What a training run has done; saved in its checkpoint, so a resume carries on from it."""
+    step: int = 0            # env steps (every env worker's, summed)
+    updates: int = 0         # gradient updates (RMA: adapter minibatches)
+    wall_s: float = 0.0
+    curve: list = dataclasses.field(default_factory=list)     # curve.csv rows
+    code: list = dataclasses.field(default_factory=list)      # code_version() at each (re)start
+    # SAC
+    credit: float = 0.0      # updates owed (utd x env steps), paid in whole updates
+    episodes: int = 0
+    recent: list = dataclasses.field(default_factory=list)    # (return, speed) of the last 10 episodes
+    # RMA phase 2
+    round: int = 0
+    returns: list = dataclasses.field(default_factory=list)   # the student's returns in this round
+
+    @classmethod
+    def from_dict(cls, saved):
+        state = cls(**{f.name: saved[f.name] for f in dataclasses.fields(cls) if f.name in saved})
+        # checkpoints from before speeds were logged hold bare returns
+        state.recent = [r if isinstance(r, (tuple, list)) else (r, float("nan")) for r in state.recent]
+        return state
 
 
-def _rng_state(rng):
-    """torch's generators and, unless rng is None, the numpy generator rng."""
-    state = {"torch": torch.get_rng_state()} | ({"numpy": rng.bit_generator.state} if rng is not None else {})
-    if torch.cuda.is_available():
-        state["cuda"] = torch.cuda.get_rng_state_all()
-    return state
+class Resumable:
+    """The skeleton every training run shares (SAC and RMA phase 2), used as `with ... as run`:
+    run.state is a RunState, new or resumed from the cell's checkpoint.pt along with the learner's
+    `parts` (name -> object with state_dict / load_state_dict). SIGINT/SIGTERM are held until the
+    loop's next run.stop_point(), which checkpoints and raises Interrupted; run.finish() writes
+    the cell and drops the checkpoint."""
 
+    def __init__(self, d, cfg, status, parts, log, resumed=lambda s: f"at env step {s.step} ({s.updates} updates)"):
+        self.d, self.cfg, self.parts, self.log = d, cfg, parts, log
+        self.path, self.state = d / "checkpoint.pt", RunState()
+        if status == "resume":
+            saved = _torch_load(self.path)
+            for name, part in parts.items():
+                part.load_state_dict(saved[name])
+            self.state = RunState.from_dict(saved["run"])
+            log(f"{d}: resuming {resumed(self.state)}")
+        # the code that runs from here: meta.json names the commit the run started at, and resumes
+        self.state.code.append({"env_step": self.state.step, **code_version()})
+        self._clock = time.perf_counter()
 
-def _set_rng_state(rng, state):
-    torch.set_rng_state(state["torch"])
-    if rng is not None:
-        rng.bit_generator.state = state["numpy"]
-    if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+    def __enter__(self):
+        self._signals = _stop_signals()
+        self.stop = self._signals.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        return self._signals.__exit__(*exc)
+
+    def tick(self):
+        """Add the wall time since the last tick to state.wall_s."""
+        now = time.perf_counter()
+        self.state.wall_s += now - self._clock
+        self._clock = now
+
+    def checkpoint(self, **states):
+        """Write checkpoint.pt (and curve.csv) atomically; `states` replace parts' current ones."""
+        self.tick()
+        states = {name: part.state_dict() for name, part in self.parts.items()} | states
+        if self.state.curve:
+            write_atomic(self.d / "curve.csv", curve_csv(self.state.curve))
+        save_torch_atomic(self.path, {"config": self.cfg, "run": dataclasses.asdict(self.state), **states})
+
+    def stop_point(self, where, **states):
+        """If a signal came: checkpoint, then raise Interrupted (the CLI exits 128 + signum)."""
+        signum = self.stop["signal"]
+        if signum is not None:
+            self.checkpoint(**states)
+            raise Interrupted(f"{Cell.of(self.cfg).label}: stopped by signal {signum} {where}; checkpoint "
+                              "written, rerun the same command to resume", signum)
+
+    def finish(self, actor, device, threads, **extra):
+        self.tick()
+        finish_cell(self.d, self.cfg, actor, self.state, device, threads, **extra)
+        self.path.unlink(missing_ok=True)
 
 
 def _progress(enabled, length, label):
@@ -1807,114 +1893,97 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
         return train_sac(cfg, d, status, device, threads, progress, log)
 
 
+def sac_updates(sac, replay, n, batch_size, history, state, losses):
+    """n SAC updates on replay samples (PER priorities refreshed), their losses added to `losses`.
+    A non-finite loss stops the run; its last checkpoint is kept."""
+    for _ in range(n):
+        slots, batch, weights = replay.sample(batch_size, history)
+        out, td = sac.update(batch, weights)
+        if replay.tree is not None:
+            replay.update_priorities(slots, td)
+        critic, actor = float(out["critic_loss"]), float(out["actor_loss"])
+        if not math.isfinite(critic + actor):
+            raise DmapError(f"the SAC loss became {critic + actor} at env step {state.step} (update {state.updates}): "
+                            "stopped; the last good checkpoint is kept")
+        losses.update(n=losses["n"] + 1, critic=losses["critic"] + critic, actor=losses["actor"] + actor)
+        state.updates += 1
+
+
+def curve_row(state, sac, losses):
+    """One curve.csv row: the means of the last 10 episodes and of the losses since the last row."""
+    recent = np.array(state.recent[-10:], float).reshape(-1, 2)   # (return, speed)
+    mean = recent.mean(0) if len(recent) else (float("nan"),) * 2
+    n = losses["n"] or float("nan")
+    return {"env_step": state.step, "wall_s": round(state.wall_s, 3), "updates": state.updates,
+            "episodes": state.episodes, "train_return": float(mean[0]), "train_speed": float(mean[1]),
+            "alpha": float(sac.log_alpha.detach().exp()),
+            "critic_loss": losses["critic"] / n, "actor_loss": losses["actor"] / n}
+
+
+def crossed(step, every, num_envs):
+    """Rows and checkpoints fall at multiples of `every` env steps, across resumes too."""
+    return step // every > (step - num_envs) // every
+
+
 def train_sac(cfg, d, status, device, threads, progress, log):
-    """The SAC loop of one cell (the caller holds its lock and decided new / resume)."""
+    """The SAC loop of one cell (the caller holds its lock and decided new / resume): act (uniform
+    noise before learning_starts), step every env worker while the updates it pays for run."""
     device = pick_device(device)
     torch.set_num_threads(check_positive("threads", threads))
     torch.manual_seed(cfg["seed"])
     rng = np.random.default_rng(cfg["seed"])
     sac = SAC(cfg["arch"], cfg["env"], device, {k: cfg[k] for k in SAC_HPARAMS}, **net_options(cfg))
     replay = Replay(cfg["env"], cfg["num_envs"], cfg["buffer_size"], cfg["prioritized"], device, cfg["per_weights"])
-    run = {"step": 0, "updates": 0, "credit": 0.0, "wall_s": 0.0, "episodes": 0, "recent": [], "curve": []}
-    ckpt_path = d / "checkpoint.pt"
-    if status == "resume":
-        ckpt = _torch_load(ckpt_path)
-        _load_sac_state(sac, ckpt["sac"])
-        replay.load_state_dict(ckpt["replay"])
-        _set_rng_state(rng, ckpt["rng"])
-        run = ckpt["run"]
-        run["recent"] = [r if isinstance(r, (tuple, list)) else (r, float("nan")) for r in run["recent"]]
-        log(f"{d}: resuming at env step {run['step']} ({run['updates']} updates)")
-    # the code that runs from here: meta.json names the commit the run started at, and resumes
-    run.setdefault("code", []).append({"env_step": run["step"], **code_version()})
-    raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated",
-                                                      "morphology")) * 4 + 4
-    log(f"replay: {replay.cap * replay.n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
-        f"({replay.nbytes() / (replay.cap * replay.n_envs) / raw:.2f}x the raw transition size), "
-        f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s); "
-        f"precision {cfg['precision']} ({precision_reason(cfg['arch'], cfg['precision'], device)})")
-    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], run["step"]),
-                      time_limit=cfg["time_limit"])
-    sums = {"n": 0, "critic_loss": 0.0, "actor_loss": 0.0}
-    n_a = env_dims(cfg["env"])[1]
     history = "history" in sac.actor.inputs + sac.critic.inputs
-
-    def save_checkpoint():
-        write_atomic(d / "curve.csv", curve_csv(run["curve"]))
-        save_torch_atomic(ckpt_path, {"config": cfg, "run": run, "sac": _sac_state(sac),
-                                      "replay": replay.state_dict(), "rng": _rng_state(rng)})
-
-    def learn(n_updates):
-        for _ in range(n_updates):
-            slots, batch, weights = replay.sample(cfg["batch_size"], history)
-            losses, td = sac.update(batch, weights)
-            if replay.tree is not None:
-                replay.update_priorities(slots, td)
-            loss = losses["critic_loss"] + losses["actor_loss"]
-            if not torch.isfinite(loss):
-                raise DmapError(f"the SAC loss became {float(loss)} at env step {run['step']} (update "
-                                f"{run['updates']}): stopped; the last good checkpoint {ckpt_path} is kept")
-            sums["n"] += 1
-            sums["critic_loss"] += float(losses["critic_loss"])
-            sums["actor_loss"] += float(losses["actor_loss"])
-            run["updates"] += 1
-
-    def log_row():
-        n = max(sums["n"], 1)
-        recent = np.array(run["recent"][-10:], float).reshape(-1, 2)   # (return, speed) of the last 10
-        mean = recent.mean(0) if len(recent) else (float("nan"),) * 2
-        run["curve"].append({"env_step": run["step"], "wall_s": round(run["wall_s"], 3), "updates": run["updates"],
-                             "episodes": run["episodes"], "train_return": float(mean[0]), "train_speed": float(mean[1]),
-                             "alpha": float(sac.log_alpha.detach().exp()),
-                             "critic_loss": sums["critic_loss"] / n if sums["n"] else float("nan"),
-                             "actor_loss": sums["actor_loss"] / n if sums["n"] else float("nan")})
-        sums.update(n=0, critic_loss=0.0, actor_loss=0.0)
-
-    def crossed(step, every):  # rows and checkpoints at multiples of `every`, across resumes too
-        return step // every > (step - cfg["num_envs"]) // every
-
-    label = f"{cfg['env']}/{cfg['arch']}/sigma{cfg['sigma']}/seed{cfg['seed']}"
-    try:
-        with _stop_signals() as stop, _progress(progress, cfg["env_steps"], label) as bar:
-            if bar is not None:
-                bar.update(run["step"])
-            t_start, step_start = time.perf_counter(), run["step"]
-            while run["step"] < cfg["env_steps"]:
-                t0 = time.perf_counter()
-                if run["step"] < cfg["learning_starts"]:
-                    action = rng.uniform(-1, 1, (cfg["num_envs"], n_a)).astype(np.float32)
-                else:
-                    with torch.no_grad():
-                        mean, log_std, _ = sac.actor(pick(rollout.obs_tensors(device), sac.actor))
-                        action = squashed_sample(mean, log_std)[0].cpu().numpy()
-                    run["credit"] += cfg["utd"] * cfg["num_envs"]
-                n_updates = int(run["credit"])
-                run["credit"] -= n_updates
-                finished = rollout.step(action, replay, work=lambda: learn(n_updates))
-                run["step"] += cfg["num_envs"]
-                run["episodes"] += len(finished)
-                run["recent"] = (run["recent"] + finished)[-10:]
-                run["wall_s"] += time.perf_counter() - t0
-                rate = (run["step"] - step_start) / (time.perf_counter() - t_start)
-                status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
-                    *run["recent"][-1]) if run["recent"] else "no episode finished yet")
-                if crossed(run["step"], cfg["log_every"]) or run["step"] >= cfg["env_steps"]:
-                    log_row()
-                    if progress and bar is None:
-                        log(f"{label}: step {run['step']}/{cfg['env_steps']}, {run['updates']} updates, {status}")
+    n_a, n_envs, label = env_dims(cfg["env"])[1], cfg["num_envs"], Cell.of(cfg).label
+    with Resumable(d, cfg, status, {"sac": sac, "replay": replay, "rng": RNG(rng)}, log) as run:
+        s = run.state
+        raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated",
+                                                          "morphology")) * 4 + 4
+        log(f"replay: {replay.cap * n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
+            f"({replay.nbytes() / (replay.cap * n_envs) / raw:.2f}x the raw transition size), "
+            f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s); "
+            f"precision {cfg['precision']} ({precision_reason(cfg['arch'], cfg['precision'], device)})")
+        rollout = Rollout(cfg["env"], cfg["sigma"], n_envs, _env_seed(cfg["seed"], s.step), time_limit=cfg["time_limit"])
+        losses = {"n": 0, "critic": 0.0, "actor": 0.0}
+        try:
+            with _progress(progress, cfg["env_steps"], label) as bar:
                 if bar is not None:
-                    bar.update(cfg["num_envs"], status)
-                if stop["signal"] is not None:
-                    save_checkpoint()
-                    raise Interrupted(f"{label}: stopped by signal {stop['signal']} at env step {run['step']}; "
-                                      f"checkpoint written, rerun the same command to resume", stop["signal"])
-                if crossed(run["step"], cfg["checkpoint_every"]):
-                    save_checkpoint()
-    finally:
-        rollout.close()
-    finish_cell(d, cfg, sac.actor, run, device, threads, replay_bytes=replay.nbytes())
-    ckpt_path.unlink(missing_ok=True)
-    log(f"{d}: trained {run['step']} env steps, {run['updates']} updates in {run['wall_s']:.0f} s")
+                    bar.update(s.step)
+                t_start, step_start = time.perf_counter(), s.step
+                while s.step < cfg["env_steps"]:
+                    if s.step < cfg["learning_starts"]:
+                        action = rng.uniform(-1, 1, (n_envs, n_a)).astype(np.float32)
+                    else:
+                        with torch.no_grad():
+                            mean, log_std, _ = sac.actor(pick(rollout.obs_tensors(device), sac.actor))
+                            action = squashed_sample(mean, log_std)[0].cpu().numpy()
+                        s.credit += cfg["utd"] * n_envs
+                    n = int(s.credit)
+                    s.credit -= n
+                    finished = rollout.step(action, replay, work=lambda: sac_updates(
+                        sac, replay, n, cfg["batch_size"], history, s, losses))
+                    s.step += n_envs
+                    s.episodes += len(finished)
+                    s.recent = (s.recent + finished)[-10:]
+                    run.tick()
+                    rate = (s.step - step_start) / (time.perf_counter() - t_start)
+                    status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
+                        *s.recent[-1]) if s.recent else "no episode finished yet")
+                    if crossed(s.step, cfg["log_every"], n_envs) or s.step >= cfg["env_steps"]:
+                        s.curve.append(curve_row(s, sac, losses))
+                        losses = {"n": 0, "critic": 0.0, "actor": 0.0}
+                        if progress and bar is None:
+                            log(f"{label}: step {s.step}/{cfg['env_steps']}, {s.updates} updates, {status}")
+                    if bar is not None:
+                        bar.update(n_envs, status)
+                    run.stop_point(f"at env step {s.step}")
+                    if crossed(s.step, cfg["checkpoint_every"], n_envs):
+                        run.checkpoint()
+        finally:
+            rollout.close()
+        run.finish(sac.actor, device, threads, replay_bytes=replay.nbytes())
+    log(f"{d}: trained {s.step} env steps, {s.updates} updates in {s.wall_s:.0f} s")
     return d
 
 
@@ -1938,63 +2007,36 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg["rma_lr"])
     steps = cfg["rma_rounds"] * cfg["rma_episodes"] * cfg["rma_max_steps"]
     data = Replay(cfg["env"], cfg["num_envs"], cfg["num_envs"] * (steps + 2 * T + 1), False, device)
-    run = {"step": 0, "updates": 0, "wall_s": 0.0, "curve": [], "round": 0, "returns": []}
-    ckpt_path = d / "checkpoint.pt"
-    if status == "resume":
-        ckpt = _torch_load(ckpt_path)
-        actor.adapter.load_state_dict(ckpt["adapter"])
-        opt.load_state_dict(ckpt["opt"])
-        data.load_state_dict(ckpt["data"])
-        _set_rng_state(None, ckpt["rng"])
-        run = ckpt["run"]
-        log(f"{d}: resuming RMA phase 2 at round {run['round'] + 1} ({len(run['returns'])} episodes in)")
-    run.setdefault("code", []).append({"env_step": run["step"], **code_version()})
-    rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], run["step"]),
-                      max_episode_steps=cfg["rma_max_steps"])
-    clock = [time.perf_counter()]
-
-    def learner_state():
-        return {"adapter": actor.adapter.state_dict(), "opt": opt.state_dict(), "rng": _rng_state(None)}
-
-    def save_checkpoint(state):
-        now = time.perf_counter()
-        run["wall_s"] += now - clock[0]
-        clock[0] = now
-        save_torch_atomic(ckpt_path, {"config": cfg, "run": run, "data": data.state_dict(), **state})
-
-    def stopped(signum):
-        return Interrupted(f"{d}: stopped by signal {signum} in RMA round {run['round'] + 1}; checkpoint "
-                           f"written, rerun the same command to resume", signum)
-    try:
-        with _stop_signals() as stop:
-            while run["round"] < cfg["rma_rounds"]:
-                while len(run["returns"]) < cfg["rma_episodes"]:    # the student acts: its own histories
+    learner = {"adapter": actor.adapter, "opt": opt, "rng": RNG()}
+    with Resumable(d, cfg, status, learner | {"data": data}, log, resumed=lambda s: (
+            f"RMA phase 2 at round {s.round + 1} ({len(s.returns)} episodes in)")) as run:
+        s = run.state
+        rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], s.step),
+                          max_episode_steps=cfg["rma_max_steps"])
+        try:
+            while s.round < cfg["rma_rounds"]:
+                while len(s.returns) < cfg["rma_episodes"]:    # the student acts: its own histories
                     with torch.no_grad():
                         mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
                         action = squashed_sample(mean, log_std)[0].cpu().numpy()
-                    run["returns"] += [ret for ret, _ in rollout.step(action, data)]
-                    run["step"] += cfg["num_envs"]
-                    if stop["signal"] is not None:
-                        save_checkpoint(learner_state())
-                        raise stopped(stop["signal"])
-                before_fit = copy.deepcopy(learner_state())    # a stopped fit restarts from here
-                loss = _fit_adapter(actor, opt, data, cfg, stop)
-                if loss is None:
-                    save_checkpoint(before_fit)
-                    raise stopped(stop["signal"])
-                run["updates"] += cfg["rma_epochs"] * math.ceil(data.n * data.n_envs / cfg["rma_batch_size"])
-                run["curve"].append({"round": run["round"], "env_step": run["step"], "samples": data.n * data.n_envs,
-                                     "student_return": float(np.mean(run["returns"])), "regression_loss": loss})
+                    s.returns += [ret for ret, _ in rollout.step(action, data)]
+                    s.step += cfg["num_envs"]
+                    run.stop_point(f"in RMA round {s.round + 1}")
+                before_fit = copy.deepcopy({name: part.state_dict() for name, part in learner.items()})
+                loss = _fit_adapter(actor, opt, data, cfg, run.stop)
+                run.stop_point(f"in RMA round {s.round + 1}", **before_fit)   # a stopped fit restarts
+                s.updates += cfg["rma_epochs"] * math.ceil(data.n * data.n_envs / cfg["rma_batch_size"])
+                s.curve.append({"round": s.round, "env_step": s.step, "samples": data.n * data.n_envs,
+                                "student_return": float(np.mean(s.returns)), "regression_loss": loss})
                 if progress:
-                    log(f"{d}: round {run['round'] + 1}/{cfg['rma_rounds']}, {data.n * data.n_envs} samples, "
-                        f"student return {np.mean(run['returns']):.0f}, regression loss {loss:.4g}")
-                run["round"], run["returns"] = run["round"] + 1, []
-                save_checkpoint(learner_state())
-    finally:
-        rollout.close()
-    finish_cell(d, cfg, actor.cpu(), run, device, threads, oracle_policy_sha256=json.loads(
-        (oracle_dir / "meta.json").read_text())["policy_sha256"])
-    ckpt_path.unlink(missing_ok=True)
+                    log(f"{d}: round {s.round + 1}/{cfg['rma_rounds']}, {data.n * data.n_envs} samples, "
+                        f"student return {np.mean(s.returns):.0f}, regression loss {loss:.4g}")
+                s.round, s.returns = s.round + 1, []
+                run.checkpoint()
+        finally:
+            rollout.close()
+        run.finish(actor.cpu(), device, threads, oracle_policy_sha256=json.loads(
+            (oracle_dir / "meta.json").read_text())["policy_sha256"])
     return d
 
 

@@ -701,7 +701,7 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     step = ckpt["run"]["step"]
     assert 0 < step < 4000 and not (d / "meta.json").exists()
     restored = {}
-    real_replay, real_sac = dmap.Replay.load_state_dict, dmap._load_sac_state
+    real_replay, real_sac = dmap.Replay.load_state_dict, dmap.SAC.load_state_dict
 
     def spy_replay(self, state):
         real_replay(self, state)
@@ -709,9 +709,9 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
 
     def spy_sac(sac, state):
         real_sac(sac, state)
-        restored["sac"] = copy.deepcopy(dmap._sac_state(sac))
+        restored["sac"] = copy.deepcopy(sac.state_dict())
     monkeypatch.setattr(dmap.Replay, "load_state_dict", spy_replay)
-    monkeypatch.setattr(dmap, "_load_sac_state", spy_sac)
+    monkeypatch.setattr(dmap.SAC, "load_state_dict", spy_sac)
     started_at = dmap.code_version()   # what the killed run saw; the rerun "runs newer code"
     monkeypatch.setattr(dmap, "code_version", lambda: {"git_commit": "newer", "dmap_py_modified": True})
     lines = []
@@ -757,6 +757,21 @@ def test_env_workers_die_with_a_killed_trainer_and_print_nothing(tmp_path):
     _, err = proc.communicate(timeout=60)
     time.sleep(1.0)
     assert _process_group(proc.pid) == [] and "Traceback" not in err and "BrokenPipe" not in err
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux's")
+def test_starting_env_workers_leaves_the_trainers_own_signals_and_life_alone():
+    """AsyncVectorEnv builds one env in the trainer for its spaces: the worker setup must not run
+    there (it made the trainer ignore SIGTERM and die with its parent shell, e.g. under nohup)."""
+    import ctypes
+    before = signal.getsignal(signal.SIGTERM)
+    rollout = dmap.Rollout("hopper", 0.1, 2, 0)
+    try:
+        death_signal = ctypes.c_int()
+        ctypes.CDLL(None).prctl(2, ctypes.byref(death_signal))   # PR_GET_PDEATHSIG
+        assert signal.getsignal(signal.SIGTERM) == before and death_signal.value == 0
+    finally:
+        rollout.close()
 
 
 def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
