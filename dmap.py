@@ -1464,10 +1464,6 @@ class Cell:
         object.__setattr__(self, "seed", int(self.seed))
 
     @classmethod
-    def of(cls, cfg):
-        return cls(cfg["env"], cfg["arch"], cfg["sigma"], cfg["seed"])
-
-    @classmethod
     def at(cls, d):
         """The cell whose directory is d (.../<env>/<arch>/sigma<σ>/seed<k>)."""
         d = Path(d)
@@ -1511,47 +1507,128 @@ def check_positive(name, value, integer=True):
     return value
 
 
-def train_config(env_name, arch, sigma, seed, profile="quick", device="cpu", **overrides):
-    """Everything that determines a cell's result, validated (SPEC §8); None overrides are ignored.
-    `device` (the one the run trains on) decides the default precision."""
-    check_env_name(env_name)
+def check_trainable(arch):
     if arch not in TRAINABLE:
         hint = ": it is a DMAP cell evaluated by `python dmap.py ablate`" if arch == "dmap-ne" else ""
         raise DmapError(f"arch {arch!r} cannot be trained{hint}; choose from {', '.join(TRAINABLE)}")
-    if profile not in PROFILES:
-        raise DmapError(f"unknown profile {profile!r}: choose from {', '.join(PROFILES)}")
-    cell = Cell(env_name, arch, sigma, seed)
-    cfg = {"env": cell.env, "arch": arch, "sigma": cell.sigma, "seed": cell.seed, "profile": profile,
-           "buffer_size": REPLAY_SIZE[env_name], "prioritized": PRIORITIZED[env_name], **SAC_HPARAMS,
-           **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch == "rma" else {}),
-           **({"attention": "formula"} if arch == "dmap" else {}),
-           "precision": default_precision(arch, device)}
-    unknown = {k for k, v in overrides.items() if v is not None} - set(cfg)
-    if unknown:
-        only = " (attention applies to dmap only)" if unknown == {"attention"} else ""
-        raise DmapError(f"unknown config keys {sorted(unknown)}{only}")
-    cfg.update({k: v for k, v in overrides.items() if v is not None})
-    for key in ("env_steps", "num_envs", "buffer_size", "batch_size", "log_every", "checkpoint_every"):
-        check_positive(key, cfg[key])
-    for key in ("utd", "lr", "tau"):
-        check_positive(key, cfg[key], integer=False)
-    if cfg["learning_starts"] < 0:
-        raise DmapError(f"--learning-starts must be >= 0, got {cfg['learning_starts']}")
-    if cfg["env_steps"] % cfg["num_envs"]:
-        raise DmapError(f"--env-steps {cfg['env_steps']} must be a multiple of --num-envs {cfg['num_envs']} "
-                        "(each step advances every env worker)")
-    for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS}).items():
-        if key in cfg:
-            check_choice(key, cfg[key], allowed)
-    check_positive("adam_eps", cfg["adam_eps"], integer=False)
-    if cfg["precision"] == "bf16" and arch not in ENCODER_ARCHS:
-        raise DmapError(f"--precision bf16 applies to {', '.join(ENCODER_ARCHS)} (their history encoders); "
-                        f"{arch} has none")
-    return cfg
+    return arch
+
+
+def _option(help, type=None, choices=None):
+    """A TrainConfig field that `train` exposes as --<name> (None: the profile's or the default)."""
+    return dataclasses.field(default=None, metadata={"help": help, "type": type, "choices": choices})
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything that determines a cell's result (SPEC §4-5), validated on construction.
+
+    for_cell() fills it from the profile and the defaults; config.json holds as_dict(). The
+    fields made with _option() are the `train` command's options (generated from them)."""
+    # the cell and its budget profile
+    env: str
+    arch: str
+    sigma: float
+    seed: int
+    profile: str
+    # budget (PROFILES): an update costs ~100 env steps, so budgets spend env steps freely
+    env_steps: int = _option("Override the profile's env steps.", int)
+    utd: float = _option("Gradient updates per env step.", float)
+    learning_starts: int = _option("Uniform random env steps before learning.", int)
+    num_envs: int = _option("Env worker processes.", int)
+    log_every: int = _option("Env steps between curve.csv rows.", int)
+    checkpoint_every: int = _option("Env steps between checkpoints.", int)
+    # replay (SPEC §4): prioritised for all but ant
+    buffer_size: int = _option("Replay capacity (transitions).", int)
+    prioritized: bool = None
+    # the paper's SAC (SAC_HPARAMS)
+    gamma: float = None
+    batch_size: int = None
+    lr: float = None
+    tau: float = None
+    initial_alpha: float = None
+    # where the paper is silent: the authors' RLlib 1.6 SAC, and our one deviation (time_limit)
+    critic_loss: str = _option("Default: huber (RLlib).", choices=SAC_CHOICES["critic_loss"])
+    per_priority: str = _option("PER priority from the twins' |TD|. Default: mean (RLlib).",
+                                choices=SAC_CHOICES["per_priority"])
+    per_weights: str = _option("Importance weights normalised by the buffer's or the batch's largest. "
+                               "Default: buffer (RLlib).", choices=SAC_CHOICES["per_weights"])
+    adam_eps: float = _option("Default: 1e-7 (RLlib).", float)
+    time_limit: str = _option("Bootstrap at the 1000-step limit (default) or treat it as terminal (RLlib).",
+                              choices=SAC_CHOICES["time_limit"])
+    # networks and precision
+    attention: str = _option("DMAP only: the paper's formula (default) or the authors' released computation.",
+                             choices=ATTENTIONS)
+    precision: str = _option("Of the history encoders (tcn, rma, dmap). Default: bf16 where the hardware has "
+                             "it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
+    # RMA phase 2 (rma only; RMA_HPARAMS, RMA_PROFILES)
+    rma_lr: float = None
+    rma_batch_size: int = None
+    rma_rounds: int = None
+    rma_episodes: int = None
+    rma_epochs: int = None
+    rma_max_steps: int = None
+
+    @classmethod
+    def for_cell(cls, cell, profile="quick", device="cpu", **overrides):
+        """The config of a cell at a profile; None overrides are ignored. `device` (the one the
+        run trains on) decides the default precision."""
+        check_trainable(cell.arch)
+        check_choice("profile", profile, PROFILES)
+        values = {"buffer_size": REPLAY_SIZE[cell.env], "prioritized": PRIORITIZED[cell.env], **SAC_HPARAMS,
+                  **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if cell.arch == "rma" else {}),
+                  **({"attention": "formula"} if cell.arch == "dmap" else {}),
+                  "precision": default_precision(cell.arch, device)}
+        given = {k: v for k, v in overrides.items() if v is not None}
+        unknown = set(given) - set(values)
+        if unknown:
+            only = " (attention applies to dmap only)" if unknown == {"attention"} else ""
+            raise DmapError(f"unknown config keys {sorted(unknown)}{only}")
+        return cls(**dataclasses.asdict(cell), profile=profile, **values | given)
+
+    def __post_init__(self):
+        Cell(self.env, self.arch, self.sigma, self.seed)
+        for key in ("env_steps", "num_envs", "buffer_size", "batch_size", "log_every", "checkpoint_every"):
+            check_positive(key, getattr(self, key))
+        for key in ("utd", "lr", "tau", "adam_eps"):
+            check_positive(key, getattr(self, key), integer=False)
+        if self.learning_starts < 0:
+            raise DmapError(f"--learning-starts must be >= 0, got {self.learning_starts}")
+        if self.env_steps % self.num_envs:
+            raise DmapError(f"--env-steps {self.env_steps} must be a multiple of --num-envs {self.num_envs} "
+                            "(each step advances every env worker)")
+        for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS}).items():
+            if getattr(self, key) is not None:
+                check_choice(key, getattr(self, key), allowed)
+        if self.precision == "bf16" and self.arch not in ENCODER_ARCHS:
+            raise DmapError(f"--precision bf16 applies to {', '.join(ENCODER_ARCHS)} (their history encoders); "
+                            f"{self.arch} has none")
+
+    @property
+    def cell(self):
+        return Cell(self.env, self.arch, self.sigma, self.seed)
+
+    @property
+    def sac_hparams(self):
+        return {k: getattr(self, k) for k in SAC_HPARAMS}
+
+    def as_dict(self):
+        """config.json: the keys that apply to this arch (no None)."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    @classmethod
+    def options(cls):
+        """The click options of `train`, one per _option() field."""
+        out = []
+        for f in dataclasses.fields(cls):
+            if f.metadata.get("help"):
+                kind = click.Choice(f.metadata["choices"]) if f.metadata["choices"] else f.metadata["type"]
+                out.append(click.option(flag(f.name), type=kind, help=f.metadata["help"]))
+        return out
 
 
 def net_options(cfg):
-    """What build_nets needs of a cell's config (cells from before these keys: the defaults)."""
+    """What build_nets needs of a cell's config (a stored dict; cells from before these keys: the defaults)."""
     return {"attention": cfg.get("attention", "formula"), "precision": cfg.get("precision", "fp32")}
 
 
@@ -1569,9 +1646,10 @@ def cell_status(d, cfg):
             continue
         old = read_json(stored, "retrain the cell with --force") if name == "config.json" \
             else _torch_load(stored)["config"]
-        diff = config_diff(old, cfg)
+        wanted = cfg.as_dict()
+        diff = config_diff(old, wanted)
         if diff:
-            shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {cfg.get(k)!r}" for k in diff)
+            shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
             raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
         if name == "config.json" and (d / "meta.json").exists():
             check_policy_file(d)
@@ -1618,7 +1696,7 @@ def run_meta(cfg, code, extra):
     of each segment of the run, with its env step; a resumed run lists the later ones."""
     import platform
     first, *resumes = code
-    return {"profile": cfg["profile"], "git_commit": first["git_commit"],
+    return {"profile": cfg.profile, "git_commit": first["git_commit"],
             "dmap_py_modified": first["dmap_py_modified"], **({"resumes": resumes} if resumes else {}),
             "host": platform.node(), "cpu": platform.processor() or platform.machine(),
             "versions": {"python": platform.python_version(), "torch": torch.__version__,
@@ -1630,8 +1708,8 @@ def run_meta(cfg, code, extra):
 def finish_cell(d, cfg, actor, run, device, threads, **extra):
     """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done);
     run: the RunState of section 8."""
-    sha = save_torch_atomic(d / "policy.pt", {"config": cfg, "actor": actor.state_dict()})
-    write_atomic(d / "config.json", json.dumps(cfg, indent=2, sort_keys=True) + "\n")
+    sha = save_torch_atomic(d / "policy.pt", {"config": cfg.as_dict(), "actor": actor.state_dict()})
+    write_atomic(d / "config.json", json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
     write_atomic(d / "curve.csv", curve_csv(run.curve))
     meta = run_meta(cfg, run.code, {"env_steps": run.step, "updates": run.updates, "wall_s": round(run.wall_s, 1),
                                     "device": device, "threads": threads, "policy_sha256": sha, **extra})
@@ -1856,14 +1934,14 @@ class Resumable:
         states = {name: part.state_dict() for name, part in self.parts.items()} | states
         if self.state.curve:
             write_atomic(self.d / "curve.csv", curve_csv(self.state.curve))
-        save_torch_atomic(self.path, {"config": self.cfg, "run": dataclasses.asdict(self.state), **states})
+        save_torch_atomic(self.path, {"config": self.cfg.as_dict(), "run": dataclasses.asdict(self.state), **states})
 
     def stop_point(self, where, **states):
         """If a signal came: checkpoint, then raise Interrupted (the CLI exits 128 + signum)."""
         signum = self.stop["signal"]
         if signum is not None:
             self.checkpoint(**states)
-            raise Interrupted(f"{Cell.of(self.cfg).label}: stopped by signal {signum} {where}; checkpoint "
+            raise Interrupted(f"{self.cfg.cell.label}: stopped by signal {signum} {where}; checkpoint "
                               "written, rerun the same command to resume", signum)
 
     def finish(self, actor, device, threads, **extra):
@@ -1882,13 +1960,13 @@ def _progress(enabled, length, label):
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
     """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
-    d = Cell.of(cfg).dir(root)
+    d = cfg.cell.dir(root)
     with cell_lock(d, log):
         status = "new" if force else cell_status(d, cfg)
         if status == "done":
             log(f"{d}: already trained with this config, skipped (--force retrains)")
             return d
-        if cfg["arch"] == "rma":
+        if cfg.arch == "rma":
             return train_rma(cfg, root, d, status, device, threads, progress, log)
         return train_sac(cfg, d, status, device, threads, progress, log)
 
@@ -1930,12 +2008,12 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     noise before learning_starts), step every env worker while the updates it pays for run."""
     device = pick_device(device)
     torch.set_num_threads(check_positive("threads", threads))
-    torch.manual_seed(cfg["seed"])
-    rng = np.random.default_rng(cfg["seed"])
-    sac = SAC(cfg["arch"], cfg["env"], device, {k: cfg[k] for k in SAC_HPARAMS}, **net_options(cfg))
-    replay = Replay(cfg["env"], cfg["num_envs"], cfg["buffer_size"], cfg["prioritized"], device, cfg["per_weights"])
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    sac = SAC(cfg.arch, cfg.env, device, cfg.sac_hparams, **net_options(cfg.as_dict()))
+    replay = Replay(cfg.env, cfg.num_envs, cfg.buffer_size, cfg.prioritized, device, cfg.per_weights)
     history = "history" in sac.actor.inputs + sac.critic.inputs
-    n_a, n_envs, label = env_dims(cfg["env"])[1], cfg["num_envs"], Cell.of(cfg).label
+    n_a, n_envs, label = env_dims(cfg.env)[1], cfg.num_envs, cfg.cell.label
     with Resumable(d, cfg, status, {"sac": sac, "replay": replay, "rng": RNG(rng)}, log) as run:
         s = run.state
         raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated",
@@ -1943,26 +2021,26 @@ def train_sac(cfg, d, status, device, threads, progress, log):
         log(f"replay: {replay.cap * n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
             f"({replay.nbytes() / (replay.cap * n_envs) / raw:.2f}x the raw transition size), "
             f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s); "
-            f"precision {cfg['precision']} ({precision_reason(cfg['arch'], cfg['precision'], device)})")
-        rollout = Rollout(cfg["env"], cfg["sigma"], n_envs, _env_seed(cfg["seed"], s.step), time_limit=cfg["time_limit"])
+            f"precision {cfg.precision} ({precision_reason(cfg.arch, cfg.precision, device)})")
+        rollout = Rollout(cfg.env, cfg.sigma, n_envs, _env_seed(cfg.seed, s.step), time_limit=cfg.time_limit)
         losses = {"n": 0, "critic": 0.0, "actor": 0.0}
         try:
-            with _progress(progress, cfg["env_steps"], label) as bar:
+            with _progress(progress, cfg.env_steps, label) as bar:
                 if bar is not None:
                     bar.update(s.step)
                 t_start, step_start = time.perf_counter(), s.step
-                while s.step < cfg["env_steps"]:
-                    if s.step < cfg["learning_starts"]:
+                while s.step < cfg.env_steps:
+                    if s.step < cfg.learning_starts:
                         action = rng.uniform(-1, 1, (n_envs, n_a)).astype(np.float32)
                     else:
                         with torch.no_grad():
                             mean, log_std, _ = sac.actor(pick(rollout.obs_tensors(device), sac.actor))
                             action = squashed_sample(mean, log_std)[0].cpu().numpy()
-                        s.credit += cfg["utd"] * n_envs
+                        s.credit += cfg.utd * n_envs
                     n = int(s.credit)
                     s.credit -= n
                     finished = rollout.step(action, replay, work=lambda: sac_updates(
-                        sac, replay, n, cfg["batch_size"], history, s, losses))
+                        sac, replay, n, cfg.batch_size, history, s, losses))
                     s.step += n_envs
                     s.episodes += len(finished)
                     s.recent = (s.recent + finished)[-10:]
@@ -1970,15 +2048,15 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                     rate = (s.step - step_start) / (time.perf_counter() - t_start)
                     status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
                         *s.recent[-1]) if s.recent else "no episode finished yet")
-                    if crossed(s.step, cfg["log_every"], n_envs) or s.step >= cfg["env_steps"]:
+                    if crossed(s.step, cfg.log_every, n_envs) or s.step >= cfg.env_steps:
                         s.curve.append(curve_row(s, sac, losses))
                         losses = {"n": 0, "critic": 0.0, "actor": 0.0}
                         if progress and bar is None:
-                            log(f"{label}: step {s.step}/{cfg['env_steps']}, {s.updates} updates, {status}")
+                            log(f"{label}: step {s.step}/{cfg.env_steps}, {s.updates} updates, {status}")
                     if bar is not None:
                         bar.update(n_envs, status)
                     run.stop_point(f"at env step {s.step}")
-                    if crossed(s.step, cfg["checkpoint_every"], n_envs):
+                    if crossed(s.step, cfg.checkpoint_every, n_envs):
                         run.checkpoint()
         finally:
             rollout.close()
@@ -1993,43 +2071,43 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     Resumable like train_sac: a checkpoint after every round and on SIGINT/SIGTERM."""
     device = pick_device(device)
     torch.set_num_threads(check_positive("threads", threads))
-    torch.manual_seed(cfg["seed"])
-    oracle_cfg = {k: v for k, v in cfg.items() if not k.startswith("rma_")} | {
-        "arch": "oracle", "precision": default_precision("oracle", device)}
-    oracle_dir = Cell.of(cfg).needs.dir(root)
-    if trained_dir(root, Cell.of(cfg).needs, cfg["profile"]) is None:   # a trained one is used as it is
+    torch.manual_seed(cfg.seed)
+    oracle_cfg = dataclasses.replace(cfg, arch="oracle", precision=default_precision("oracle", device),
+                                     **{f.name: None for f in dataclasses.fields(cfg) if f.name.startswith("rma_")})
+    oracle_dir = cfg.cell.needs.dir(root)
+    if trained_dir(root, cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
         train(oracle_cfg, root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
-    actor = RMAActor(*env_dims(cfg["env"]), precision=cfg["precision"])
+    actor = RMAActor(*env_dims(cfg.env), precision=cfg.precision)
     actor.oracle.load_state_dict(oracle.state_dict())
     actor.to(device)
-    opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg["rma_lr"])
-    steps = cfg["rma_rounds"] * cfg["rma_episodes"] * cfg["rma_max_steps"]
-    data = Replay(cfg["env"], cfg["num_envs"], cfg["num_envs"] * (steps + 2 * T + 1), False, device)
+    opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg.rma_lr)
+    steps = cfg.rma_rounds * cfg.rma_episodes * cfg.rma_max_steps
+    data = Replay(cfg.env, cfg.num_envs, cfg.num_envs * (steps + 2 * T + 1), False, device)
     learner = {"adapter": actor.adapter, "opt": opt, "rng": RNG()}
     with Resumable(d, cfg, status, learner | {"data": data}, log, resumed=lambda s: (
             f"RMA phase 2 at round {s.round + 1} ({len(s.returns)} episodes in)")) as run:
         s = run.state
-        rollout = Rollout(cfg["env"], cfg["sigma"], cfg["num_envs"], _env_seed(cfg["seed"], s.step),
-                          max_episode_steps=cfg["rma_max_steps"])
+        rollout = Rollout(cfg.env, cfg.sigma, cfg.num_envs, _env_seed(cfg.seed, s.step),
+                          max_episode_steps=cfg.rma_max_steps)
         try:
-            while s.round < cfg["rma_rounds"]:
-                while len(s.returns) < cfg["rma_episodes"]:    # the student acts: its own histories
+            while s.round < cfg.rma_rounds:
+                while len(s.returns) < cfg.rma_episodes:    # the student acts: its own histories
                     with torch.no_grad():
                         mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
                         action = squashed_sample(mean, log_std)[0].cpu().numpy()
                     s.returns += [ret for ret, _ in rollout.step(action, data)]
-                    s.step += cfg["num_envs"]
+                    s.step += cfg.num_envs
                     run.stop_point(f"in RMA round {s.round + 1}")
                 before_fit = copy.deepcopy({name: part.state_dict() for name, part in learner.items()})
                 loss = _fit_adapter(actor, opt, data, cfg, run.stop)
                 run.stop_point(f"in RMA round {s.round + 1}", **before_fit)   # a stopped fit restarts
-                s.updates += cfg["rma_epochs"] * math.ceil(data.n * data.n_envs / cfg["rma_batch_size"])
+                s.updates += cfg.rma_epochs * math.ceil(data.n * data.n_envs / cfg.rma_batch_size)
                 s.curve.append({"round": s.round, "env_step": s.step, "samples": data.n * data.n_envs,
                                 "student_return": float(np.mean(s.returns)), "regression_loss": loss})
                 if progress:
-                    log(f"{d}: round {s.round + 1}/{cfg['rma_rounds']}, {data.n * data.n_envs} samples, "
+                    log(f"{d}: round {s.round + 1}/{cfg.rma_rounds}, {data.n * data.n_envs} samples, "
                         f"student return {np.mean(s.returns):.0f}, regression loss {loss:.4g}")
                 s.round, s.returns = s.round + 1, []
                 run.checkpoint()
@@ -2045,9 +2123,9 @@ def _fit_adapter(actor, opt, data, cfg, stop):
     mean, or None when a signal arrived (the caller restores the state from before the fit)."""
     slots = (torch.arange(data.n_envs, device=data.device)[:, None] * data.cap
              + torch.arange(data.n, device=data.device)).reshape(-1)
-    for _ in range(cfg["rma_epochs"]):
+    for _ in range(cfg.rma_epochs):
         total = 0.0
-        for batch_slots in slots[torch.randperm(len(slots), device=data.device)].split(cfg["rma_batch_size"]):
+        for batch_slots in slots[torch.randperm(len(slots), device=data.device)].split(cfg.rma_batch_size):
             if stop["signal"] is not None:
                 return None
             obs = data.gather(batch_slots)["obs"]
@@ -2307,8 +2385,7 @@ def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: 
     """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it."""
     source = cell.source
     if train_missing and trained_dir(root, cell, profile) is None:   # a trained cell is evaluated as it is
-        train(train_config(source.env, source.arch, source.sigma, source.seed, profile), root, device="cpu",
-              threads=1, progress=False, log=log)
+        train(TrainConfig.for_cell(source, profile), root, device="cpu", threads=1, progress=False, log=log)
     evaluate_cell(root, cell, n_bodies=n_bodies, log=log)
 
 
@@ -3021,31 +3098,20 @@ def testsets(force):
 DEFAULT_THREADS = 1
 
 
+def _train_options(fn):
+    """One --<key> option per TrainConfig option field (its help text, type and choices)."""
+    for option in reversed(TrainConfig.options()):
+        fn = option(fn)
+    return fn
+
+
 @cli.command("train")
 @click.option("--env", "env_name", required=True, help=f"One of {', '.join(ENV_NAMES)}.")
 @click.option("--arch", required=True, help=f"One of {', '.join(TRAINABLE)}.")
 @click.option("--sigma", type=float, default=0.1, show_default=True, help="Training perturbation sigma.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
-@click.option("--env-steps", type=int, help="Override the profile's env steps.")
-@click.option("--utd", type=float, help="Gradient updates per env step.")
-@click.option("--learning-starts", type=int, help="Uniform random env steps before learning.")
-@click.option("--num-envs", type=int, help="Env worker processes.")
-@click.option("--buffer-size", type=int, help="Replay capacity (transitions).")
-@click.option("--log-every", type=int, help="Env steps between curve.csv rows.")
-@click.option("--checkpoint-every", type=int, help="Env steps between checkpoints.")
-@click.option("--critic-loss", type=click.Choice(SAC_CHOICES["critic_loss"]), help="Default: huber (RLlib).")
-@click.option("--per-priority", type=click.Choice(SAC_CHOICES["per_priority"]),
-              help="PER priority from the twins' |TD|. Default: mean (RLlib).")
-@click.option("--per-weights", type=click.Choice(SAC_CHOICES["per_weights"]),
-              help="Importance weights normalised by the buffer's or the batch's largest. Default: buffer (RLlib).")
-@click.option("--adam-eps", type=float, help="Default: 1e-7 (RLlib).")
-@click.option("--time-limit", type=click.Choice(SAC_CHOICES["time_limit"]),
-              help="Bootstrap at the 1000-step limit (default) or treat it as terminal (RLlib).")
-@click.option("--attention", type=click.Choice(ATTENTIONS), help="DMAP only: the paper's formula (default) "
-              "or the authors' released computation.")
-@click.option("--precision", type=click.Choice(PRECISIONS), help="Of the history encoders (tcn, rma, dmap). "
-              "Default: bf16 where the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32.")
+@_train_options
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=DEFAULT_THREADS, show_default=True, help="Torch threads.")
 @click.option("--force", is_flag=True, help="Retrain even if the cell exists (or has another config).")
@@ -3055,7 +3121,8 @@ def train_command(env_name, arch, sigma, seed, profile, device, threads, force, 
 
     Example: python dmap.py train --env hopper --arch dmap --sigma 0.3 --seed 0 --profile quick
     """
-    cfg = train_config(env_name, arch, sigma, seed, profile, pick_device(device), **overrides)
+    cfg = TrainConfig.for_cell(Cell(env_name, check_trainable(arch), sigma, seed), profile, pick_device(device),
+                               **overrides)
     train(cfg, artifacts, device=device, threads=threads, force=force, log=click.echo)
 
 
@@ -3476,9 +3543,9 @@ def bench_train(steps=3000, learning_starts=1000):
         runs = [("simple", 1.0, True, "fp32"), ("simple", 0.1, True, "fp32"), ("simple", 1.0, False, "fp32")] + [
             ("dmap", utd, True, p) for utd in (1.0, 0.25) for p in ("fp32", "bf16") if p == "fp32" or native_bf16()]
         for arch, utd, prioritized, precision in runs:
-            cfg = train_config("hopper", arch, 0.1, 0, "quick", env_steps=steps, learning_starts=learning_starts,
-                               utd=utd, prioritized=prioritized, log_every=steps, checkpoint_every=10 * steps,
-                               precision=precision)
+            cfg = TrainConfig.for_cell(Cell("hopper", arch, 0.1, 0), "quick", env_steps=steps,
+                                       learning_starts=learning_starts, utd=utd, prioritized=prioritized,
+                                       log_every=steps, checkpoint_every=10 * steps, precision=precision)
             d = train(cfg, Path(tmp) / f"{arch}{utd}{prioritized}{precision}", device="cpu", threads=1,
                       progress=False, log=lambda *_: None)
             ours[arch, utd, prioritized, precision] = rate = steps / json.loads((d / "meta.json").read_text())["wall_s"]
@@ -3486,7 +3553,7 @@ def bench_train(steps=3000, learning_starts=1000):
                       if precision == "bf16" else "")
             lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {precision} {rate:6.0f} env steps/s "
                          f"({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
-                         f"{cfg['num_envs']} env workers, updates from step {learning_starts}){versus}")
+                         f"{cfg.num_envs} env workers, updates from step {learning_starts}){versus}")
     try:
         from stable_baselines3 import SAC as SB3SAC
     except ImportError:

@@ -637,7 +637,8 @@ def test_sum_tree_find_is_the_cumsum_search(n):
     assert torch.equal(tree.find(u), torch.searchsorted(p.cumsum(0), u, right=True))
     assert tree.find(tree.total()[None]).item() == p.nonzero()[-1].item()
     assert tree.min_positive() == p[p > 0].min()
-    tree.set(torch.where(p > 0, p, torch.inf).argmin(keepdim=True), torch.zeros(1, dtype=torch.float64))  # retire the smallest
+    smallest = torch.where(p > 0, p, torch.inf).argmin(keepdim=True)
+    tree.set(smallest, torch.zeros(1, dtype=torch.float64))                      # retire it
     tree.set(torch.tensor([n - 1]), torch.tensor([0.25], dtype=torch.float64))
     q = tree.leaves(torch.arange(n))
     assert tree.min_positive() == q[q > 0].min()
@@ -654,7 +655,7 @@ def test_replay_stores_each_transition_once():
 
 
 def smoke_cfg(env_name="hopper", arch="simple", **kw):
-    return dmap.train_config(env_name, arch, 0.1, 0, "smoke", **kw)
+    return dmap.TrainConfig.for_cell(dmap.Cell(env_name, arch, 0.1, 0), "smoke", **kw)
 
 
 @pytest.mark.parametrize("env_name", ENVS)
@@ -777,7 +778,7 @@ def test_starting_env_workers_leaves_the_trainers_own_signals_and_life_alone():
 def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
     dmap.train(smoke_cfg(arch="oracle"), tmp_path, progress=False, log=lambda *_: None)
     cfg = smoke_cfg(arch="rma", rma_rounds=8)
-    code = (f"import sys, dmap\ncfg = dmap.train_config('hopper', 'rma', 0.1, 0, 'smoke', rma_rounds=8)\n"
+    code = (f"import sys, dmap\ncfg = dmap.TrainConfig.for_cell(dmap.Cell('hopper', 'rma', 0.1, 0), 'smoke', rma_rounds=8)\n"
             f"try:\n    dmap.train(cfg, {str(tmp_path)!r}, progress=False, log=print)\n"
             f"except dmap.Interrupted as e:\n    sys.exit(128 + e.signum)")
     d = tmp_path / "hopper" / "rma" / "sigma0.1" / "seed0"
@@ -821,8 +822,8 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
     stored = json.loads((d / "config.json").read_text())
     legacy = {k: v for k, v in stored.items() if k not in dmap.LEGACY_CONFIG}
     assert dmap.config_diff(legacy, smoke_cfg(critic_loss="mse", per_priority="max", per_weights="batch",
-                                              adam_eps=1e-8)) == []
-    assert "critic_loss" in dmap.config_diff(legacy, smoke_cfg())
+                                              adam_eps=1e-8).as_dict()) == []
+    assert "critic_loss" in dmap.config_diff(legacy, smoke_cfg().as_dict())
     with pytest.raises(dmap.DmapError, match="attention applies to dmap only"):
         smoke_cfg(attention="released")
     with pytest.raises(dmap.DmapError, match="--precision bf16 applies to tcn, rma, dmap"):
@@ -834,21 +835,21 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
 
 
 def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_path, monkeypatch):
-    cfg = dmap.train_config("hopper", "dmap", 0.1, 0, "smoke", precision="bf16")
+    cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 0), "smoke", precision="bf16")
     lines = []
     d = dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert "precision bf16" in lines[0] and dmap.load_policy(d)[0].precision == "bf16"
     with pytest.raises(dmap.DmapError, match=r"precision: stored 'bf16' != asked 'fp32'"):
-        dmap.train(dmap.train_config("hopper", "dmap", 0.1, 0, "smoke", precision="fp32"), tmp_path,
+        dmap.train(dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 0), "smoke", precision="fp32"), tmp_path,
                    progress=False, log=lambda *_: None)
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
-    cfg = dmap.train_config("hopper", "dmap", 0.1, 1, "smoke")
-    assert cfg["precision"] == "fp32"
+    cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 1), "smoke")
+    assert cfg.precision == "fp32"
     lines = []
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert "precision fp32 (this cpu has no native bf16" in lines[0]
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": True)
-    assert [dmap.train_config("hopper", a, 0.1, 0, "smoke")["precision"] for a in ("oracle", "tcn", "dmap")] == \
+    assert [dmap.TrainConfig.for_cell(dmap.Cell("hopper", a, 0.1, 0), "smoke").precision for a in ("oracle", "tcn", "dmap")] == \
         ["fp32", "fp32", "bf16"]                                    # bf16 only where the bench measured a gain
 
 
@@ -873,6 +874,20 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path, monkeypatch
     ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
     assert ckpt["run"]["updates"] <= 60 and not (d / "meta.json").exists()
     assert all(torch.isfinite(v).all() for v in ckpt["sac"]["actor"].values())
+
+
+def test_train_config_owns_the_options_and_the_keys_of_each_arch():
+    """`train`'s options are generated from TrainConfig; config.json holds only the arch's keys."""
+    help_text = run_cli("train", "--help").stdout
+    options = [f.name for f in dataclasses.fields(dmap.TrainConfig) if f.metadata.get("help")]
+    assert options and all(dmap.flag(name) in help_text for name in options)
+    dmap_cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.3, 0), "quick", utd=0.1)
+    assert dmap_cfg.utd == 0.1 and dmap_cfg.attention == "formula" and "rma_lr" not in dmap_cfg.as_dict()
+    simple = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "simple", 0.3, 0), "quick").as_dict()
+    assert "attention" not in simple and simple["gamma"] == 0.995 and simple["env_steps"] == 200_000
+    assert dmap.TrainConfig.for_cell(dmap.Cell("hopper", "rma", 0.3, 0), "smoke").rma_rounds == 2
+    with pytest.raises(dmap.DmapError, match="--utd must be a positive number"):
+        dataclasses.replace(dmap_cfg, utd=0)                                  # every config is validated
 
 
 def test_train_bad_input_is_one_clear_line(tmp_path):
@@ -913,7 +928,7 @@ def trained_cells(tmp_path_factory):
     """Smoke cells of hopper sigma 0.3, seed 0: dmap, and rma on top of its oracle."""
     root = tmp_path_factory.mktemp("cells")
     for arch in ("dmap", "rma"):
-        dmap.train(dmap.train_config("hopper", arch, 0.3, 0, "smoke"), root, progress=False, log=lambda *_: None)
+        dmap.train(dmap.TrainConfig.for_cell(dmap.Cell("hopper", arch, 0.3, 0), "smoke"), root, progress=False, log=lambda *_: None)
     return root
 
 
@@ -1094,7 +1109,7 @@ def test_ctrl_c_or_sigterm_stops_the_whole_grid_and_a_rerun_resumes(tmp_path, si
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_or_sigterm_stops_eval_jobs_with_no_worker_left(tmp_path, signum):
     """Ant episodes run their 1000 steps, so a 2-worker eval is still busy when the signal comes."""
-    dmap.train(dmap.train_config("ant", "simple", 0.1, 0, "smoke"), tmp_path, progress=False, log=lambda *_: None)
+    dmap.train(dmap.TrainConfig.for_cell(dmap.Cell("ant", "simple", 0.1, 0), "smoke"), tmp_path, progress=False, log=lambda *_: None)
     args = [sys.executable, dmap.__file__, "eval", "--env", "ant", "--arch", "simple", "--sigma", "0.1",
             "--test-sigma", "0.1", "--jobs", "2", "--artifacts", str(tmp_path)]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
