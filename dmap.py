@@ -62,6 +62,9 @@ PROFILES = {
               "log_every": 100, "checkpoint_every": 200},
     "quick": {"env_steps": 200_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 2000, "checkpoint_every": 10_000},
+    # Oracle on hopper sigma 0.3 stands at 200-600 k env steps and hops from ~700 k (issue 14's A/B)
+    "medium": {"env_steps": 1_000_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
+               "log_every": 10_000, "checkpoint_every": 50_000},
     "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 10_000, "checkpoint_every": 100_000},
 }
@@ -85,6 +88,7 @@ PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
 RMA_HPARAMS = {"rma_lr": 1e-3, "rma_batch_size": 32}
 RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
                 "quick": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
+                "medium": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
                 "paper": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000}}
 ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
 PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
@@ -2529,8 +2533,9 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
 
 # =============================================================================================
 # 11. Tables
-# Owns every table of the paper (SPEC §7) as Markdown, LaTeX and CSV; a cell without results is
-# shown missing, never invented. Uses sections 1-10 and the paper's values (appendix).
+# Owns every table of the paper (SPEC §7) as Markdown, LaTeX and CSV, a cell without results shown
+# missing, never invented; and reproduce_grid, a grid filled then tabled (its report). Uses 1-10
+# and the paper's values (appendix).
 # =============================================================================================
 
 P_BOLD = 1e-3
@@ -2646,6 +2651,44 @@ def render_table(table, fmt):
             writer.writerow([c[0] for c in row] + [";".join(h for h, c in zip(header, row) if c[1])])
         return buf.getvalue()
     raise DmapError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
+
+
+# --- The grid, then its tables ----------------------------------------------------------------
+@dataclasses.dataclass
+class GridReport:
+    """What reproduce_grid found and did: each cell's state before, the cells it filled and those
+    that failed, the tables built afterwards (label -> build_table's dict), and the cells left
+    missing (not asked to train) with the CPU-hours they would take."""
+    before: dict
+    todo: list
+    failed: dict
+    tables: dict
+    missing: list
+    missing_cpu_h: float
+
+
+def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, train_missing=False, jobs=1,
+                   executor="local", address=None, cpus_per_cell=1, tables=TABLES, compare_paper=False, log=print):
+    """Every (env, arch, sigma, seed) cell: evaluate what is trained, train what is missing when
+    train_missing, then build the tables from what is cached. Logs one line on the grid first."""
+    check_positive("jobs", jobs)
+    check_positive("cpus-per-cell", cpus_per_cell)
+    cells = [Cell(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
+    before = {c: cell_state(root, c, profile, n_bodies) for c in cells}
+    counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing")}
+    missing = [c for c in cells if before[c] == "missing"]
+    cpu_h = sum(estimate_cpu_s(c, profile, n_bodies) for c in missing) / 3600
+    log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
+        f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
+        f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)")
+    todo = [c for c in cells if before[c] == "trained" or (train_missing and before[c] == "missing")]
+    if todo and executor == "ray":
+        start_ray(address)
+        root = str(Path(root).resolve())   # the path every node sees
+    failed = run_grid(root, todo, profile, n_bodies, jobs, train_missing, log=log, executor=executor,
+                      cpus_per_cell=cpus_per_cell) if todo else {}
+    built = {label: build_table(label, root, envs, sigmas, seeds, profile, n_bodies, compare_paper) for label in tables}
+    return GridReport(before, todo, failed, built, [c for c in missing if not train_missing], cpu_h)
 
 
 # =============================================================================================
@@ -3207,24 +3250,10 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
     if not Path(artifacts).is_dir() and not train_missing:
         raise DmapError(f"--artifacts {artifacts} does not exist: give the directory of the cached cells "
                         "(or add --train to create it and train into it)")
-    cells = [Cell(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
-    state = {c: cell_state(artifacts, c, profile, n_bodies) for c in cells}
-    counts = {s: sum(v == s for v in state.values()) for s in ("evaluated", "trained", "missing")}
-    missing = [c for c in cells if state[c] == "missing"]
-    cpu_h = sum(estimate_cpu_s(c, profile, n_bodies) for c in missing) / 3600
-    click.echo(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
-               f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
-               f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)")
-    todo = [c for c in cells if state[c] == "trained" or (train_missing and state[c] == "missing")]
-    check_positive("cpus-per-cell", cpus_per_cell)
-    if todo and executor == "ray":
-        start_ray(address)
-        artifacts = str(Path(artifacts).resolve())   # the path every node sees
-    failed = run_grid(artifacts, todo, profile, n_bodies, jobs, train_missing, log=click.echo, executor=executor,
-                      cpus_per_cell=cpus_per_cell) if todo else {}
+    report = reproduce_grid(artifacts, envs, archs, sigmas, seeds, profile, n_bodies, train_missing, jobs, executor,
+                            address, cpus_per_cell, labels, compare_paper, log=click.echo)
     out, unwritable = Path(out) if out else Path(artifacts) / "tables", None
-    for label in labels:
-        table = build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies, compare_paper)
+    for label, table in report.tables.items():
         for fmt in formats:
             if unwritable is None:
                 try:
@@ -3232,15 +3261,15 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
                 except OSError as e:   # read-only artifacts (a shared or mounted copy): print only
                     unwritable = e.strerror or str(e)
         click.echo("\n" + render_table(table, "md"))
-    if missing and not train_missing:
-        click.echo(f"{len(missing)} cells are missing (shown as {MISSING}), about {cpu_h:.1f} CPU-hours. To fill "
-                   f"them: python dmap.py reproduce --train --jobs N (same options)")
+    if report.missing and not train_missing:
+        click.echo(f"{len(report.missing)} cells are missing (shown as {MISSING}), about {report.missing_cpu_h:.1f} "
+                   "CPU-hours. To fill them: python dmap.py reproduce --train --jobs N (same options)")
     click.echo(f"tables written to {out}" if unwritable is None else
                f"note: tables printed only, {out} is not writable ({unwritable}); --out DIR writes them elsewhere")
-    if failed:
-        for cell, error in failed.items():
+    if report.failed:
+        for cell, error in report.failed.items():
             click.echo(f"failed: {cell.label}: {error}", err=True)
-        raise DmapError(f"{len(failed)} of {len(todo)} cells failed (listed above); rerun to retry them")
+        raise DmapError(f"{len(report.failed)} of {len(report.todo)} cells failed (listed above); rerun to retry them")
 
 
 @cli.command()
