@@ -2703,6 +2703,9 @@ FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep
 NEEDS_ANT = ("limb_sweep",)   # the paper's single-limb sweep is of the Ant, whatever --envs says
 ARCH_COLORS = {"simple": "#7f7f7f", "oracle": "#1f77b4", "tcn": "#ff7f0e", "rma": "#9467bd", "dmap": "#2ca02c"}
 WINDOW = 30  # steps per speed average (paper §4.4)
+# Bodies per seed the analyses run: each is a 1000-step episode, and attention + UMAP + adaptation
+# on 100 bodies x 3 seeds are 1.7 M env steps (~25 min on one core); 20 keep `figures` near 5 min
+ANALYSIS_BODIES = 20
 
 
 class MissingCells(DmapError):
@@ -2921,13 +2924,14 @@ def fig_attention(ctx):
     _require(missing, "attention heatmaps")   # before any episode runs
     fig, axes = plt.subplots(1, len(ctx["envs"]), figsize=(3.6 * len(ctx["envs"]), 5), squeeze=False)
     for ax, e in zip(axes[0], ctx["envs"]):
-        bodies = load_testset(e, sigma)[0][:ctx["n_bodies"]]
+        bodies = load_testset(e, sigma)[0][:ctx["analysis_bodies"]]
         K = np.mean([tr["K"].mean(0) for a in _counted(ctx, f"attention {e}", actors[e], len(bodies))
                      for tr in trace_bodies(a, e, bodies, ctx["episode_steps"])], axis=0)
         im = ax.imshow(K, aspect="auto", cmap="viridis")
         ax.set_yticks(range(K.shape[0]), STATE_NAMES[e] + tuple(f"a: {n}" for n in ACTION_NAMES[e]), fontsize=6)
         ax.set_xticks(range(K.shape[1]), ACTION_NAMES[e], rotation=60, ha="right", fontsize=6)
-        ax.set_title(f"{ENV_LABELS[e]}, σ = {sigma}: mean K")
+        ax.set_title(f"{ENV_LABELS[e]}, σ = {sigma}: mean K\n({len(actors[e])} seeds × {len(bodies)} IID test bodies)",
+                     fontsize=8)
         fig.colorbar(im, ax=ax, fraction=0.05)
     return fig
 
@@ -2962,7 +2966,7 @@ def fig_umap(ctx):
     missing = []
     actors = _actors(ctx, e, "dmap", sigma, missing)
     _require(missing, "UMAP / tangling")
-    bodies = load_testset(e, sigma)[0][:max(3, ctx["n_bodies"])]
+    bodies = load_testset(e, sigma)[0][:max(3, ctx["analysis_bodies"])]
     traces = trace_bodies(actors[0], e, bodies, ctx["episode_steps"])
     ctx.get("log", lambda *_: None)(f"    umap: {len(traces)}/{len(traces)} episodes")
     fig, axes = plt.subplots(1, 3, figsize=(10, 3))
@@ -3026,7 +3030,7 @@ def fig_adaptation(ctx):
     actors = {arch: _actors(ctx, e, arch, sigma, missing) for arch in ("rma", "dmap")}
     _require(missing, "adaptation speed")
     steps, n = ctx["episode_steps"], ctx["episode_steps"] // WINDOW
-    bodies = load_testset(e, sigma)[0][:max(2, ctx["n_bodies"])]
+    bodies = load_testset(e, sigma)[0][:max(2, ctx["analysis_bodies"])]
     fig, axes = plt.subplots(1, 2, figsize=(7.5, 2.8), sharey=True)
     for arch, arch_actors in actors.items():
         for ax, switch in ((axes[0], False), (axes[1], True)):
@@ -3039,6 +3043,7 @@ def fig_adaptation(ctx):
             ax.fill_between(t, mean - np.nanstd(w, 0) / np.sqrt(len(w)), mean + np.nanstd(w, 0) / np.sqrt(len(w)),
                             color=ARCH_COLORS[arch], alpha=0.25, lw=0)
     axes[0].set(title=f"{ENV_LABELS[e]}: from rest, unseen body", xlabel="step", ylabel="COM speed (m/s)")
+    fig.suptitle(f"mean ± SEM over {len(actors['dmap'])} seeds × {len(bodies)} IID test bodies", fontsize=8)
     axes[1].axvline(steps // 2, color="k", lw=0.6, ls="--")
     axes[1].set(title="body switched mid-episode (set_morphology)", xlabel="step")
     legend(axes[0])
@@ -3281,20 +3286,24 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
 @click.option("--seeds", default="0-2", show_default=True)
 @click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE, show_default=True,
               help="Test bodies per test set (eval files of that size; analyses run that many).")
+@click.option("--analysis-bodies", type=click.IntRange(1, TESTSET_SIZE), default=ANALYSIS_BODIES, show_default=True,
+              help="IID test bodies per seed that the attention, UMAP and adaptation analyses run (100: all).")
 @click.option("--episode-steps", type=click.IntRange(WINDOW, MAX_EPISODE_STEPS), default=MAX_EPISODE_STEPS,
               show_default=True, help="Episode length of the analyses that run the policies.")
 @click.option("--sweep-points", type=click.IntRange(2, 21), default=6, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), help="Default: <artifacts>/figures.")
 @click.option("--strict", is_flag=True, help="Fail when a figure that needs Ant cells (limb_sweep) cannot be built.")
 @ARTIFACTS_OPTION
-def figures(which, profile, envs, sigmas, seeds, n_bodies, episode_steps, sweep_points, out, strict, artifacts):
+def figures(which, profile, envs, sigmas, seeds, n_bodies, analysis_bodies, episode_steps, sweep_points, out, strict,
+            artifacts):
     """Build the paper's figures (PNG + PDF) from the cached cells; lists what is missing.
 
     Example: python dmap.py figures --envs hopper --sigmas 0.3 --seeds 0-2 --which curves,attention
     """
     ctx = {"root": artifacts, "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
            "sigmas": _list(sigmas, float, SIGMAS_TRAIN, "sigma"), "seeds": _list(seeds, int, what="seed"),
-           "n_bodies": n_bodies, "episode_steps": episode_steps, "sweep_points": sweep_points, "log": click.echo}
+           "n_bodies": n_bodies, "analysis_bodies": analysis_bodies, "episode_steps": episode_steps,
+           "sweep_points": sweep_points, "log": click.echo}
     out = Path(out or Path(artifacts) / "figures")
     torch.set_num_threads(1)
     failed, names = [], _list(which, str, FIGURES, "figure")

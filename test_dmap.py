@@ -1300,7 +1300,8 @@ def figure_grid(tmp_path_factory):
 
 def test_every_figure_builds_from_a_smoke_grid(figure_grid):
     out = run_cli("figures", "--profile", "smoke", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0",
-                  "--bodies", "3", "--episode-steps", "60", "--sweep-points", "2", "--artifacts", str(figure_grid))
+                  "--bodies", "3", "--analysis-bodies", "3", "--episode-steps", "60", "--sweep-points", "2",
+                  "--artifacts", str(figure_grid))
     assert out.returncode == 0, out.stderr
     for name in dmap.FIGURES:
         for ext in ("png", "pdf"):
