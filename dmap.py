@@ -1467,16 +1467,6 @@ class Cell:
             raise DmapError(f"seed must be a non-negative integer, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
 
-    @classmethod
-    def at(cls, d):
-        """The cell whose directory is d (.../<env>/<arch>/sigma<σ>/seed<k>)."""
-        d = Path(d)
-        try:
-            return cls(d.parents[2].name, d.parents[1].name, float(d.parent.name.removeprefix("sigma")),
-                       int(d.name.removeprefix("seed")))
-        except (IndexError, ValueError):
-            raise DmapError(f"{d} is not a cell directory (<env>/<arch>/sigma<σ>/seed<k>)") from None
-
     @property
     def label(self):
         return f"{self.env}/{self.arch}/sigma{self.sigma}/seed{self.seed}"
@@ -1488,15 +1478,6 @@ class Cell:
     @property
     def needs(self):
         return dataclasses.replace(self, arch="oracle") if self.arch == "rma" else None
-
-    def dir(self, root):
-        return Path(root) / self.env / self.arch / f"sigma{self.sigma}" / f"seed{self.seed}"
-
-    def eval_path(self, root, test_sigma, n_bodies=TESTSET_SIZE):
-        """The body count is part of an eval's identity: a quick look (--bodies 5) gets its own
-        file and never overwrites the full results."""
-        tail = "" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}"
-        return self.dir(root) / f"eval_sigma{test_sigma}{tail}.json"
 
 
 # --- A cell's training config and its files -------------------------------------------------
@@ -1643,46 +1624,6 @@ def config_diff(stored, wanted):
     return sorted(k for k in keys if stored.get(k) != wanted.get(k))
 
 
-def cell_status(d, cfg):
-    """'done', 'resume' or 'new'; a stored config that differs from cfg is refused."""
-    for name, stored in (("config.json", d / "config.json"), ("checkpoint.pt", d / "checkpoint.pt")):
-        if not stored.exists():
-            continue
-        old = read_json(stored, "retrain the cell with --force") if name == "config.json" \
-            else _torch_load(stored)["config"]
-        wanted = cfg.as_dict()
-        diff = config_diff(old, wanted)
-        if diff:
-            shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
-            raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
-        if name == "config.json" and (d / "meta.json").exists():
-            check_policy_file(d)
-            return "done"
-    return "resume" if (d / "checkpoint.pt").exists() else "new"
-
-
-@contextlib.contextmanager
-def cell_lock(d, log=print):
-    """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
-    import fcntl
-    created = [p for p in (d, *d.parents) if not p.exists()]   # what a refused run must not leave behind
-    d.mkdir(parents=True, exist_ok=True)
-    with open(d / ".lock", "w") as f:
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            log(f"{d}: another process is training this cell, waiting for it")
-            fcntl.flock(f, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:   # refused before it began: no trace, removed while the lock is still held
-            with contextlib.suppress(OSError):   # another run may have begun in a parent meanwhile
-                if created and [p.name for p in d.iterdir()] == [".lock"]:
-                    (d / ".lock").unlink()
-                    for p in created:
-                        p.rmdir()
-
-
 def code_version():
     """The git commit of dmap.py, and whether dmap.py differs from it, when a run (re)starts."""
     try:
@@ -1734,18 +1675,6 @@ def check_policy_file(d):
     return meta
 
 
-def trained_dir(root, cell, profile=None):
-    """The directory of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are
-    trained, with `profile` when given, and intact; else None. Whether a cell must be retrained
-    for another config is train's question (cell_status), not this one."""
-    d = cell.source.dir(root)
-    try:
-        meta = check_policy_file(d)
-    except (OSError, DmapError):
-        return None
-    return d if profile in (None, meta.get("profile")) else None
-
-
 def load_policy(d):
     """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
     d = Path(d)
@@ -1775,18 +1704,103 @@ def load_eval(path, env_name, test_sigma, field="returns"):
     return values, profile
 
 
-def cell_results(root, env_name, arch, sigma, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None,
-                 field="returns"):
-    """{seed: per-body `field` (returns, speeds, ...)} of the seeds evaluated on the first n_bodies
-    test bodies (and trained with `profile`, when given: a table never mixes budgets)."""
-    found = {}
-    for seed in seeds:
-        path = Cell(env_name, arch, sigma, seed).eval_path(root, test_sigma, n_bodies)
-        if path.exists():
-            values, trained_with = load_eval(path, env_name, test_sigma, field)
-            if values is not None and len(values) == n_bodies and profile in (None, trained_with):
-                found[seed] = values
-    return found
+# --- Artifacts: the layout of cached cells and the rules of "done" ----------------------------
+class Artifacts:
+    """A root of cached cells (SPEC §5): the only code that knows where a cell's files are and
+    when a cell counts as trained (with which config and profile, intact) or evaluated (on
+    which test set and body count)."""
+
+    def __init__(self, root):
+        self.root = Path(root)
+
+    def dir(self, cell):
+        return self.root / cell.env / cell.arch / f"sigma{cell.sigma}" / f"seed{cell.seed}"
+
+    def eval_path(self, cell, test_sigma, n_bodies=TESTSET_SIZE):
+        """The body count is part of an eval's identity: a quick look (--bodies 5) gets its own
+        file and never overwrites the full results."""
+        tail = "" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}"
+        return self.dir(cell) / f"eval_sigma{test_sigma}{tail}.json"
+
+    @staticmethod
+    def cell_at(d):
+        """The cell whose directory is d (.../<env>/<arch>/sigma<σ>/seed<k>)."""
+        d = Path(d)
+        try:
+            return Cell(d.parents[2].name, d.parents[1].name, float(d.parent.name.removeprefix("sigma")),
+                        int(d.name.removeprefix("seed")))
+        except (IndexError, ValueError):
+            raise DmapError(f"{d} is not a cell directory (<env>/<arch>/sigma<σ>/seed<k>)") from None
+
+    def status(self, cfg):
+        """'done', 'resume' or 'new' for training cfg's cell; a stored config that differs is refused."""
+        d = self.dir(cfg.cell)
+        for name, stored in (("config.json", d / "config.json"), ("checkpoint.pt", d / "checkpoint.pt")):
+            if not stored.exists():
+                continue
+            old = read_json(stored, "retrain the cell with --force") if name == "config.json" \
+                else _torch_load(stored)["config"]
+            wanted = cfg.as_dict()
+            diff = config_diff(old, wanted)
+            if diff:
+                shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
+                raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
+            if name == "config.json" and (d / "meta.json").exists():
+                check_policy_file(d)
+                return "done"
+        return "resume" if (d / "checkpoint.pt").exists() else "new"
+
+    @contextlib.contextmanager
+    def lock(self, cell, log=print):
+        """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
+        import fcntl
+        d = self.dir(cell)
+        created = [p for p in (d, *d.parents) if not p.exists()]   # what a refused run must not leave behind
+        d.mkdir(parents=True, exist_ok=True)
+        with open(d / ".lock", "w") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                log(f"{d}: another process is training this cell, waiting for it")
+                fcntl.flock(f, fcntl.LOCK_EX)
+            try:
+                yield d
+            finally:   # refused before it began: no trace, removed while the lock is still held
+                with contextlib.suppress(OSError):   # another run may have begun in a parent meanwhile
+                    if created and [p.name for p in d.iterdir()] == [".lock"]:
+                        (d / ".lock").unlink()
+                        for p in created:
+                            p.rmdir()
+
+    def trained(self, cell, profile=None):
+        """The directory of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are
+        trained, with `profile` when given, and intact; else None. Whether a cell must be retrained
+        for another config is status()'s question, not this one."""
+        d = self.dir(cell.source)
+        try:
+            meta = check_policy_file(d)
+        except (OSError, DmapError):
+            return None
+        return d if profile in (None, meta.get("profile")) else None
+
+    def results(self, cell, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None, field="returns"):
+        """{seed: per-body `field` (returns, speeds, ...)} of the given seeds of cell's (env, arch,
+        sigma) that were evaluated on the first n_bodies test bodies (and trained with `profile`,
+        when given: a table never mixes budgets)."""
+        found = {}
+        for seed in seeds:
+            path = self.eval_path(dataclasses.replace(cell, seed=seed), test_sigma, n_bodies)
+            if path.exists():
+                values, trained_with = load_eval(path, cell.env, test_sigma, field)
+                if values is not None and len(values) == n_bodies and profile in (None, trained_with):
+                    found[seed] = values
+        return found
+
+    def state(self, cell, profile, n_bodies):
+        """'evaluated', 'trained' (not evaluated on every test sigma) or 'missing'."""
+        if all(self.results(cell, [cell.seed], t, n_bodies, profile) for t in SIGMAS_TEST):
+            return "evaluated"
+        return "trained" if self.trained(cell, profile) is not None else "missing"
 
 
 # =============================================================================================
@@ -1964,9 +1978,9 @@ def _progress(enabled, length, label):
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
     """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
-    d = cfg.cell.dir(root)
-    with cell_lock(d, log):
-        status = "new" if force else cell_status(d, cfg)
+    artifacts = Artifacts(root)
+    with artifacts.lock(cfg.cell, log) as d:
+        status = "new" if force else artifacts.status(cfg)
         if status == "done":
             log(f"{d}: already trained with this config, skipped (--force retrains)")
             return d
@@ -2078,8 +2092,8 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     torch.manual_seed(cfg.seed)
     oracle_cfg = dataclasses.replace(cfg, arch="oracle", precision=default_precision("oracle", device),
                                      **{f.name: None for f in dataclasses.fields(cfg) if f.name.startswith("rma_")})
-    oracle_dir = cfg.cell.needs.dir(root)
-    if trained_dir(root, cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
+    oracle_dir = Artifacts(root).dir(cfg.cell.needs)
+    if Artifacts(root).trained(cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
         train(oracle_cfg, root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
@@ -2251,13 +2265,14 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
 
     dmap-ne reads the dmap cell's weights with every e_j zeroed; its files go to the dmap-ne cell.
     Already evaluated test sigmas are skipped (after their checksum is checked) unless force."""
-    env_name, arch, source = cell.env, cell.arch, cell.source.dir(root)
+    artifacts = Artifacts(root)
+    env_name, arch, source = cell.env, cell.arch, artifacts.dir(cell.source)
     actor, _ = load_policy(source)   # checked against meta.json once, shared by every chunk
     meta = json.loads((source / "meta.json").read_text())
     check_positive("jobs", jobs)
     written, code = [], code_version()
     for test_sigma in test_sigmas:
-        path = cell.eval_path(root, test_sigma, n_bodies)
+        path = artifacts.eval_path(cell, test_sigma, n_bodies)
         kept = load_eval(path, env_name, test_sigma, "speeds")[0] if path.exists() and not force else None
         if kept is not None and len(kept) == n_bodies:   # files from before speeds were kept are redone
             continue
@@ -2377,18 +2392,10 @@ def estimate_cpu_s(cell, profile, n_bodies=TESTSET_SIZE):
     return sac
 
 
-def cell_state(root, cell, profile, n_bodies):
-    """'evaluated', 'trained' (not evaluated on every test sigma) or 'missing'."""
-    if all(cell_results(root, cell.env, cell.arch, cell.sigma, [cell.seed], t, n_bodies, profile)
-           for t in SIGMAS_TEST):
-        return "evaluated"
-    return "trained" if trained_dir(root, cell, profile) is not None else "missing"
-
-
 def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: None):
     """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it."""
     source = cell.source
-    if train_missing and trained_dir(root, cell, profile) is None:   # a trained cell is evaluated as it is
+    if train_missing and Artifacts(root).trained(cell, profile) is None:   # a trained cell is evaluated as it is
         train(TrainConfig.for_cell(source, profile), root, device="cpu", threads=1, progress=False, log=log)
     evaluate_cell(root, cell, n_bodies=n_bodies, log=log)
 
@@ -2590,10 +2597,10 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
                     + (" In parentheses: the paper's value." if compare_paper else ""))
 
     def results(e, a, trained, tested):
-        return cell_results(root, e, a, trained, seeds, tested, n_bodies, profile)
+        return Artifacts(root).results(Cell(e, a, trained, 0), seeds, tested, n_bodies, profile)
 
     def cell(e, a, trained, tested):
-        speeds = cell_results(root, e, a, trained, seeds, tested, n_bodies, profile, "speeds")
+        speeds = Artifacts(root).results(Cell(e, a, trained, 0), seeds, tested, n_bodies, profile, "speeds")
         return _cell(results(e, a, trained, tested), len(seeds), paper.get((e, trained, tested, a)), speeds)
     if label in PAIR_TABLES:
         archs, caption = PAIR_TABLES[label]
@@ -2674,7 +2681,7 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     check_positive("jobs", jobs)
     check_positive("cpus-per-cell", cpus_per_cell)
     cells = [Cell(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
-    before = {c: cell_state(root, c, profile, n_bodies) for c in cells}
+    before = {c: Artifacts(root).state(c, profile, n_bodies) for c in cells}
     counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing")}
     missing = [c for c in cells if before[c] == "missing"]
     cpu_h = sum(estimate_cpu_s(c, profile, n_bodies) for c in missing) / 3600
@@ -2756,7 +2763,7 @@ def _trained(ctx, env_name, arch, sigma):
     found, missing = {}, []
     for seed in ctx["seeds"]:
         cell = Cell(env_name, arch, sigma, seed)
-        d = trained_dir(ctx["root"], cell, ctx["profile"])
+        d = Artifacts(ctx["root"]).trained(cell, ctx["profile"])
         (found.__setitem__(seed, d) if d is not None else missing.append(cell.label))
     return found, missing
 
@@ -2769,8 +2776,8 @@ def _require(missing, what):
 
 def _per_body(ctx, env_name, arch, sigma, test_sigma, missing, field="returns"):
     """Per-body mean return (or speed, ...) over the asked seeds (None if any seed is missing)."""
-    res = cell_results(ctx["root"], env_name, arch, sigma, ctx["seeds"], test_sigma, ctx["n_bodies"], ctx["profile"],
-                       field)
+    res = Artifacts(ctx["root"]).results(Cell(env_name, arch, sigma, 0), ctx["seeds"], test_sigma, ctx["n_bodies"],
+                                         ctx["profile"], field)
     lost = [Cell(env_name, arch, sigma, k).label + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
     missing += lost
     return None if lost else np.mean(list(res.values()), axis=0)

@@ -778,7 +778,8 @@ def test_starting_env_workers_leaves_the_trainers_own_signals_and_life_alone():
 def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
     dmap.train(smoke_cfg(arch="oracle"), tmp_path, progress=False, log=lambda *_: None)
     cfg = smoke_cfg(arch="rma", rma_rounds=8)
-    code = (f"import sys, dmap\ncfg = dmap.TrainConfig.for_cell(dmap.Cell('hopper', 'rma', 0.1, 0), 'smoke', rma_rounds=8)\n"
+    code = ("import sys, dmap\n"
+            "cfg = dmap.TrainConfig.for_cell(dmap.Cell('hopper', 'rma', 0.1, 0), 'smoke', rma_rounds=8)\n"
             f"try:\n    dmap.train(cfg, {str(tmp_path)!r}, progress=False, log=print)\n"
             f"except dmap.Interrupted as e:\n    sys.exit(128 + e.signum)")
     d = tmp_path / "hopper" / "rma" / "sigma0.1" / "seed0"
@@ -849,7 +850,7 @@ def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_pat
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert "precision fp32 (this cpu has no native bf16" in lines[0]
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": True)
-    assert [dmap.TrainConfig.for_cell(dmap.Cell("hopper", a, 0.1, 0), "smoke").precision for a in ("oracle", "tcn", "dmap")] == \
+    assert [smoke_cfg(arch=a).precision for a in ("oracle", "tcn", "dmap")] == \
         ["fp32", "fp32", "bf16"]                                    # bf16 only where the bench measured a gain
 
 
@@ -928,12 +929,13 @@ def trained_cells(tmp_path_factory):
     """Smoke cells of hopper sigma 0.3, seed 0: dmap, and rma on top of its oracle."""
     root = tmp_path_factory.mktemp("cells")
     for arch in ("dmap", "rma"):
-        dmap.train(dmap.TrainConfig.for_cell(dmap.Cell("hopper", arch, 0.3, 0), "smoke"), root, progress=False, log=lambda *_: None)
+        cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", arch, 0.3, 0), "smoke")
+        dmap.train(cfg, root, progress=False, log=lambda *_: None)
     return root
 
 
 def test_a_body_is_evaluated_the_same_alone_or_in_a_batch(trained_cells):
-    actor, _ = dmap.load_policy(dmap.Cell("hopper", "dmap", 0.3, 0).dir(trained_cells))
+    actor, _ = dmap.load_policy(dmap.Artifacts(trained_cells).dir(dmap.Cell("hopper", "dmap", 0.3, 0)))
     bodies = dmap.load_testset("hopper", 0.3)[0][:3]
     together = dmap.evaluate_bodies(actor, "hopper", bodies, range(3))
     alone = dmap.evaluate_bodies(actor, "hopper", bodies[1:2], [1])
@@ -944,7 +946,7 @@ def test_a_body_is_evaluated_the_same_alone_or_in_a_batch(trained_cells):
 def test_traces_come_from_the_same_batched_episodes_as_eval(trained_cells):
     """The figures' traces are eval's episodes: same returns, a step per trace row, K per step;
     with a mid-episode switch, the half before it is the unswitched episode."""
-    actor, _ = dmap.load_policy(dmap.Cell("hopper", "dmap", 0.3, 0).dir(trained_cells))
+    actor, _ = dmap.load_policy(dmap.Artifacts(trained_cells).dir(dmap.Cell("hopper", "dmap", 0.3, 0)))
     bodies = dmap.load_testset("hopper", 0.3)[0][:3]
     plain = dmap.evaluate_bodies(actor, "hopper", bodies, range(3), max_episode_steps=80)
     traced = dmap.evaluate_bodies(actor, "hopper", bodies, range(3), max_episode_steps=80, trace=True)
@@ -970,11 +972,12 @@ def test_a_policy_that_does_nothing_has_speed_zero():
 
 
 def test_rma_phase2_lowers_its_loss_and_keeps_the_oracle_frozen(trained_cells):
-    d = dmap.Cell("hopper", "rma", 0.3, 0).dir(trained_cells)
+    d = dmap.Artifacts(trained_cells).dir(dmap.Cell("hopper", "rma", 0.3, 0))
     rounds = [r.split(",") for r in (d / "curve.csv").read_text().splitlines()]
     loss = [float(r[rounds[0].index("regression_loss")]) for r in rounds[1:]]
     assert len(loss) == 2 and loss[-1] < loss[0]
-    oracle = torch.load(dmap.Cell("hopper", "oracle", 0.3, 0).dir(trained_cells) / "policy.pt", weights_only=True)
+    oracle = torch.load(dmap.Artifacts(trained_cells).dir(dmap.Cell("hopper", "oracle", 0.3, 0)) / "policy.pt",
+                        weights_only=True)
     rma = torch.load(d / "policy.pt", weights_only=True)["actor"]
     for key, value in oracle["actor"].items():
         assert torch.equal(rma[f"oracle.{key}"], value), key
@@ -985,12 +988,13 @@ def test_rma_phase2_lowers_its_loss_and_keeps_the_oracle_frozen(trained_cells):
 def test_dmap_ne_uses_the_dmap_weights_and_differs(trained_cells):
     for arch in ("dmap", "dmap-ne"):
         dmap.evaluate_cell(trained_cells, dmap.Cell("hopper", arch, 0.3, 0), [0.3], n_bodies=3, log=lambda *_: None)
-    files = {a: json.loads(dmap.Cell("hopper", a, 0.3, 0).eval_path(trained_cells, 0.3, 3).read_text())
+    files = {a: json.loads(dmap.Artifacts(trained_cells).eval_path(dmap.Cell("hopper", a, 0.3, 0), 0.3, 3)
+                           .read_text())
              for a in ("dmap", "dmap-ne")}
     assert len(files["dmap"]["speeds"]) == 3 and len(files["dmap"]["distances"]) == 3
     steps = np.array(files["dmap"]["lengths"]) * 0.0165
     np.testing.assert_allclose(files["dmap"]["speeds"], np.array(files["dmap"]["distances"]) / steps, atol=1e-5)
-    assert not dmap.Cell("hopper", "dmap", 0.3, 0).eval_path(trained_cells, 0.3).exists()   # 3 bodies: own file
+    assert not dmap.Artifacts(trained_cells).eval_path(dmap.Cell("hopper", "dmap", 0.3, 0), 0.3).exists()  # 3 bodies
     assert files["dmap"]["policy_sha256"] == files["dmap-ne"]["policy_sha256"]
     assert files["dmap"]["returns"] != files["dmap-ne"]["returns"]
     assert files["dmap-ne"]["evaluated_at"] == dmap.code_version()   # the code that evaluated it
@@ -1005,7 +1009,7 @@ def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
         for seed in seeds:
             returns = np.round(body + shift + rng.normal(0, 20, n), 1)
             speeds = np.round(np.full(n, 0.02) if arch == "tcn" else rng.uniform(0.3, 0.6, n), 3)
-            dmap.write_atomic(dmap.Cell("hopper", arch, 0.3, seed).eval_path(root, 0.3), json.dumps(
+            dmap.write_atomic(dmap.Artifacts(root).eval_path(dmap.Cell("hopper", arch, 0.3, seed), 0.3), json.dumps(
                 {"returns": returns.tolist(), "speeds": speeds.tolist(), "testset_sha256": checksum,
                  "profile": "smoke"}))
 
@@ -1027,7 +1031,7 @@ def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
     assert dmap.render_table(table, "md") == EXPECTED_TCN_DMAP
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 2.0})   # a small gap: p > 0.001, no bold
     table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
-    res = [dmap.cell_results(tmp_path, "hopper", a, 0.3, [0, 1], 0.3) for a in ("tcn", "dmap")]
+    res = [dmap.Artifacts(tmp_path).results(dmap.Cell("hopper", a, 0.3, 0), [0, 1], 0.3) for a in ("tcn", "dmap")]
     assert dmap.paired_p(*res) > 1e-3 and not any(bold for _, bold in table["rows"][0])
     compared = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
     assert "(paper 1368 ± 20)" in compared["rows"][0][1][0]   # the paper's Hopper TCN at sigma 0.3
@@ -1054,7 +1058,7 @@ def test_reproduce_tiny_grid_trains_caches_and_reevaluates(tmp_path):
     assert "evaluated 4" in second.stdout and ": done" not in second.stdout
     assert _tables(tmp_path / "a") == tables and second.stdout.split("\n", 1)[1] == first.stdout.split(
         "\n", 1)[1].split("[4/4]")[1].split("\n", 1)[1]
-    one = dmap.Cell("hopper", "oracle", 0.3, 1).eval_path(tmp_path / "a", 0.7, 3)
+    one = dmap.Artifacts(tmp_path / "a").eval_path(dmap.Cell("hopper", "oracle", 0.3, 1), 0.7, 3)
     stored = one.read_text()
     one.unlink()
     third = run_cli(*grid, "--artifacts", str(tmp_path / "a"))
@@ -1071,7 +1075,7 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
         out = run_cli("reproduce", *args, "--artifacts", str(tmp_path))
         assert out.returncode != 0 and message in out.stderr and len(out.stderr.strip().splitlines()) == 1
     _fixture_results(tmp_path, {"simple": 0.0}, seeds=(0,))
-    path = dmap.Cell("hopper", "simple", 0.3, 0).eval_path(tmp_path, 0.3)
+    path = dmap.Artifacts(tmp_path).eval_path(dmap.Cell("hopper", "simple", 0.3, 0), 0.3)
     path.write_text(path.read_text().replace('"testset_sha256": "', '"testset_sha256": "0'))
     out = run_cli("reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0", "--artifacts", str(tmp_path))
     assert out.returncode != 0 and "checksum mismatch" in out.stderr and "Traceback" not in out.stderr
@@ -1109,7 +1113,8 @@ def test_ctrl_c_or_sigterm_stops_the_whole_grid_and_a_rerun_resumes(tmp_path, si
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_or_sigterm_stops_eval_jobs_with_no_worker_left(tmp_path, signum):
     """Ant episodes run their 1000 steps, so a 2-worker eval is still busy when the signal comes."""
-    dmap.train(dmap.TrainConfig.for_cell(dmap.Cell("ant", "simple", 0.1, 0), "smoke"), tmp_path, progress=False, log=lambda *_: None)
+    cfg = dmap.TrainConfig.for_cell(dmap.Cell("ant", "simple", 0.1, 0), "smoke")
+    dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
     args = [sys.executable, dmap.__file__, "eval", "--env", "ant", "--arch", "simple", "--sigma", "0.1",
             "--test-sigma", "0.1", "--jobs", "2", "--artifacts", str(tmp_path)]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -1123,7 +1128,7 @@ def test_ctrl_c_or_sigterm_stops_eval_jobs_with_no_worker_left(tmp_path, signum)
     assert "stopped by signal" in stderr and "Traceback" not in stderr + stdout
     time.sleep(0.5)
     assert _process_group(p.pid) == []
-    assert not dmap.Cell("ant", "simple", 0.1, 0).eval_path(tmp_path, 0.1).exists()
+    assert not dmap.Artifacts(tmp_path).eval_path(dmap.Cell("ant", "simple", 0.1, 0), 0.1).exists()
 
 
 def _half_second_cell(task):
@@ -1145,7 +1150,7 @@ def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
     pytest.importorskip("ray")
     local = run_cli(*TINY, "--artifacts", str(tmp_path / "local"))
     assert local.returncode == 0, local.stderr
-    broken = dmap.Cell("hopper", "oracle", 0.3, 1).dir(tmp_path / "ray") / "checkpoint.pt"
+    broken = dmap.Artifacts(tmp_path / "ray").dir(dmap.Cell("hopper", "oracle", 0.3, 1)) / "checkpoint.pt"
     broken.parent.mkdir(parents=True)
     broken.write_bytes(b"PK\x03\x04 truncated")                      # this cell fails: a corrupt checkpoint
     first = run_cli(*TINY, "--executor", "ray", "--address", "local", "--artifacts", str(tmp_path / "ray"))
@@ -1165,7 +1170,7 @@ def test_two_drivers_on_one_artifacts_directory(tmp_path):
     assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
     for arch in ("simple", "oracle"):
         for seed in (0, 1):
-            d = dmap.Cell("hopper", arch, 0.3, seed).dir(tmp_path)
+            d = dmap.Artifacts(tmp_path).dir(dmap.Cell("hopper", arch, 0.3, seed))
             dmap.load_policy(d)
             steps = [r.split(",")[0] for r in (d / "curve.csv").read_text().splitlines()[1:]]
             assert steps == [str(s) for s in range(100, 601, 100)]
@@ -1271,7 +1276,7 @@ def test_table_cells_from_result_files(tmp_path):
         for seed in (0, 1):
             returns = rng.normal(1000 + shift, 50, 100)
             data[arch, seed] = returns
-            dmap.write_atomic(dmap.Cell("hopper", arch, 0.3, seed).eval_path(tmp_path, 0.3),
+            dmap.write_atomic(dmap.Artifacts(tmp_path).eval_path(dmap.Cell("hopper", arch, 0.3, seed), 0.3),
                               json.dumps({"returns": returns.tolist(), "lengths": [1000] * 100,
                                           "testset_sha256": checksum, "profile": "smoke"}))
     table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
@@ -1332,17 +1337,20 @@ def test_sigmoid_fit_recovers_known_parameters():
 
 # --- Committed results --------------------------------------------------------------------------
 
+COMMITTED = dmap.Artifacts(dmap.ROOT / "artifacts")
+
+
 def committed_cells():
-    return sorted(p.parent for p in (dmap.ROOT / "artifacts").glob("*/*/sigma*/seed*/meta.json")
-                  if dmap.Cell.at(p.parent).eval_path(dmap.ROOT / "artifacts", dmap.Cell.at(p.parent).sigma).exists())
+    cells = [COMMITTED.cell_at(p.parent) for p in COMMITTED.root.glob("*/*/sigma*/seed*/meta.json")]
+    return sorted(COMMITTED.dir(c) for c in cells if COMMITTED.eval_path(c, c.sigma).exists())
 
 
 def test_committed_cells_re_evaluate_to_their_stored_returns():
     cells = committed_cells()
     if not cells:
         pytest.skip("no trained cells are committed under artifacts/")
-    env_name, arch, sigma, seed = dataclasses.astuple(dmap.Cell.at(cells[0]))
-    stored = json.loads(dmap.Cell(env_name, arch, sigma, seed).eval_path(dmap.ROOT / "artifacts", sigma).read_text())
+    env_name, arch, sigma, seed = dataclasses.astuple(dmap.Artifacts.cell_at(cells[0]))
+    stored = json.loads(COMMITTED.eval_path(dmap.Cell(env_name, arch, sigma, seed), sigma).read_text())
     actor, cfg = dmap.load_policy(cells[0])
     assert cfg["profile"] == stored["profile"] and stored["policy_sha256"] == json.loads(
         (cells[0] / "meta.json").read_text())["policy_sha256"]
@@ -1360,14 +1368,14 @@ def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_pa
         pytest.skip("no trained cells are committed under artifacts/")
     shutil.copytree(dmap.ROOT / "artifacts" / "hopper", tmp_path / "hopper")
     before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
-    env_name, arch, sigma, seed = dataclasses.astuple(dmap.Cell.at(cells[0]))
+    env_name, arch, sigma, seed = dataclasses.astuple(dmap.Artifacts.cell_at(cells[0]))
     out = run_cli("reproduce", "--bodies", "3", "--envs", env_name, "--sigmas", str(sigma), "--seeds", "0-2",
                   "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
     assert out.returncode == 0, out.stderr
     assert run_cli("eval", "--env", env_name, "--arch", arch, "--sigma", str(sigma), "--seed", str(seed),
                    "--bodies", "3", "--test-sigma", str(sigma), "--artifacts", str(tmp_path)).returncode == 0
     assert {p: p.read_bytes() for p in before} == before                # every committed file as it was
-    assert dmap.Cell(env_name, arch, sigma, seed).eval_path(tmp_path, sigma, 3).exists()
+    assert dmap.Artifacts(tmp_path).eval_path(dmap.Cell(env_name, arch, sigma, seed), sigma, 3).exists()
     # --train evaluates a cell trained with an older config as it is: no refusal, no retraining
     out = run_cli("reproduce", "--train", "--bodies", "2", "--envs", env_name, "--archs", "simple", "--sigmas",
                   str(sigma), "--seeds", "0", "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
