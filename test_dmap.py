@@ -665,7 +665,7 @@ def test_every_arch_trains_and_writes_a_loadable_cell(tmp_path, env_name, arch):
     d = dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
     assert sorted(p.name for p in d.iterdir()) == [".lock", "config.json", "curve.csv", "meta.json", "policy.pt"]
     actor, stored = dmap.load_policy(d)
-    assert stored == cfg and json.loads((d / "config.json").read_text()) == cfg
+    assert stored == cfg.as_dict() and json.loads((d / "config.json").read_text()) == cfg.as_dict()
     meta = json.loads((d / "meta.json").read_text())
     assert meta["env_steps"] == 600 and meta["updates"] == 75 and meta["profile"] == "smoke"
     rows = (d / "curve.csv").read_text().splitlines()
