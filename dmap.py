@@ -2467,6 +2467,9 @@ def _ray_cell(dmap_root, task):
     return _dmap._fill_cell_task(task)
 
 
+RAY_STOP_GRACE_S = 60   # how long a stopped Ray grid waits for its running cells to checkpoint
+
+
 def _ray_map(tasks, cpus_per_cell, stop):
     """(task, error) as cells finish, one Ray task per cell; a killed worker is a failed cell.
     Once stop["signal"] is set, the tasks not finished are cancelled."""
@@ -2477,8 +2480,16 @@ def _ray_map(tasks, cpus_per_cell, stop):
     while pending:
         ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
         if stop["signal"] is not None:
+            # ray.cancel interrupts a running task as a SIGINT would: its cell checkpoints and raises
+            # Interrupted; give those a minute to do so (queued tasks just go)
             for ref in pending:
                 ray.cancel(ref)
+            ended, _ = ray.wait(pending, num_returns=len(pending), timeout=RAY_STOP_GRACE_S)
+            for ref in ended:
+                with contextlib.suppress(Exception):
+                    ray.get(ref)
+                if (Artifacts(refs[ref][0]).dir(refs[ref][1].source) / "checkpoint.pt").exists():
+                    yield refs[ref], Interrupted("stopped", stop["signal"])
             return
         if not ready:
             continue

@@ -1163,6 +1163,26 @@ def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
     assert _tables(tmp_path / "ray") == _tables(tmp_path / "local")
 
 
+def test_ctrl_c_stops_a_ray_grid_and_its_running_cell_checkpoints(tmp_path):
+    """ray.cancel reaches a running cell as a SIGINT would: it checkpoints; queued cells never start."""
+    pytest.importorskip("ray")
+    args = [sys.executable, dmap.__file__, *TINY[:-1], "--archs", "simple,oracle,tcn", "--train", "--executor", "ray",
+            "--address", "local", "--artifacts", str(tmp_path)]
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 120
+    while not list(tmp_path.glob("hopper/*/sigma0.3/seed*/.lock")) and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)
+    p.send_signal(signal.SIGINT)
+    stdout, stderr = p.communicate(timeout=150)
+    assert p.returncode == 130 and "grid stopped by signal 2" in stderr, (stdout, stderr)
+    assert "Traceback" not in stderr + stdout
+    stopped = re.search(r"(\d+) stopped mid-cell \(([^;]*);", stderr)
+    assert int(stopped[1]) == len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/checkpoint.pt")))
+    time.sleep(0.5)
+    assert _process_group(p.pid) == []
+
+
 def test_two_drivers_on_one_artifacts_directory(tmp_path):
     procs = [subprocess.Popen([sys.executable, dmap.__file__, *TINY, "--artifacts", str(tmp_path)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
