@@ -1920,7 +1920,7 @@ class Resumable:
     the cell and drops the checkpoint."""
 
     def __init__(self, d, cfg, status, parts, log, resumed=lambda s: f"at env step {s.step} ({s.updates} updates)"):
-        self.d, self.cfg, self.parts, self.log = d, cfg, parts, log
+        self.d, self.cfg, self.parts = d, cfg, parts
         self.path, self.state = d / "checkpoint.pt", RunState()
         if status == "resume":
             saved = _torch_load(self.path)
