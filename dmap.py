@@ -824,21 +824,71 @@ def group_mlp(groups, sizes):
 
 def band_index(c_in, l_in, c_out, k, stride):
     """Where each weight of a Conv1d (c_out, c_in, k) sits in the equivalent dense matrix
-    (c_in * l_in, c_out * l_out): its flat index into the weights, or the extra zero slot."""
+    (c_out * l_out, c_in * l_in), laid out as nn.Linear's weight: its flat index into the
+    weights, or the extra zero slot."""
     l_out = (l_in - k) // stride + 1
-    index = torch.full((c_in * l_in, c_out * l_out), c_out * c_in * k, dtype=torch.long)
+    index = torch.full((c_out * l_out, c_in * l_in), c_out * c_in * k, dtype=torch.long)
     co, ci, kk, lo = torch.meshgrid(*map(torch.arange, (c_out, c_in, k, l_out)), indexing="ij")
-    index[ci * l_in + lo * stride + kk, co * l_out + lo] = (co * c_in + ci) * k + kk
+    index[co * l_out + lo, ci * l_in + lo * stride + kk] = (co * c_in + ci) * k + kk
     return index
+
+
+def _fused_linear_relu_available():
+    try:
+        return torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+    except (AttributeError, RuntimeError):
+        return False
+
+
+FUSED_LINEAR_RELU = _fused_linear_relu_available()
+
+
+class _LinearReLU(torch.autograd.Function):
+    """relu(x W^T + b) as one oneDNN kernel, the ReLU applied to the GEMM's output in place.
+
+    In bf16 it is 2-3x faster than addmm then relu_ at the encoders' shapes (thousands of rows,
+    tens to hundreds of columns), where the separate ReLU is a pass over memory as long as the
+    GEMM. Backward: the ReLU's mask, then the two GEMMs (the same maths as autograd's)."""
+
+    @staticmethod
+    def forward(ctx, x, weight, bias):
+        y = torch.ops.mkldnn._linear_pointwise(x, weight, bias, "relu", [], "")
+        ctx.save_for_backward(x, weight, y)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):
+        x, weight, y = ctx.saved_tensors
+        grad = torch.ops.aten.threshold_backward(grad, y, 0)
+        return (grad @ weight if ctx.needs_input_grad[0] else None), grad.T @ x, grad.sum(0)
+
+
+def linear_relu(x, weight, bias):
+    """relu(x W^T + b) in x's dtype: x (N, in), weight (out, in), bias (out,), the fp32 master
+    weights cast here (their gradients flow back as fp32)."""
+    weight, bias = weight.to(x.dtype), bias.to(x.dtype)
+    if x.device.type == "cpu" and FUSED_LINEAR_RELU and (x.dtype != torch.bfloat16 or native_bf16()):
+        return _LinearReLU.apply(x, weight, bias)
+    return F.relu(F.linear(x, weight, bias))
+
+
+def relu_mlp_bf16(seq, x):
+    """An mlp(..., nn.ReLU) (Linear, ReLU, ..., Linear, ReLU) on x (N, in) in bf16, each layer one
+    fused linear_relu."""
+    x = x.to(torch.bfloat16)
+    for linear in seq[::2]:
+        x = linear_relu(x, linear.weight, linear.bias)
+    return x
 
 
 class TemporalConv(nn.Module):
     """The TCN stack: Conv1d with 32 filters, k [5, 3, 3], s [4, 1, 1], no padding, ReLU.
 
     x (N, c_in, T) -> (N, 32 * 3). In fp32 oneDNN's Conv1d is fastest (bench --what update). Under
-    bf16 autocast, `banded=True` runs each layer as one dense GEMM whose matrix is scattered from
-    the same Conv1d weights every forward (AMX runs it ~3x faster than the bf16 conv at DMAP's
-    C x B rows of one channel); the parameters, and so every checkpoint, are the Conv1d's.
+    bf16 autocast, `banded=True` runs each layer as one dense GEMM + ReLU (linear_relu) whose
+    matrix is scattered from the same Conv1d weights every forward (AMX runs it ~3x faster than
+    the bf16 conv at DMAP's C x B rows of one channel); the parameters, and so every checkpoint,
+    are the Conv1d's.
     """
 
     def __init__(self, c_in, banded=False):
@@ -853,14 +903,17 @@ class TemporalConv(nn.Module):
         self.out_len = conv_out_len(T)
 
     def forward(self, x):
-        return self.as_gemms(x) if self.banded and torch.is_autocast_enabled(x.device.type) else self.net(x)
+        if self.banded and torch.is_autocast_enabled(x.device.type):
+            return self.as_gemms(x.to(torch.bfloat16))
+        return self.net(x)
 
     def as_gemms(self, x):
-        """The same stack, each layer x (N, c_in * l_in) @ W (c_in * l_in, c_out * l_out) + b."""
+        """The same stack in x's dtype, each layer relu(x (N, c_in * l_in) @ W^T + b), W
+        (c_out * l_out, c_in * l_in) banded."""
         x = x.flatten(1)
         for i, conv in enumerate(self.net[:-1:2]):
             w = torch.cat([conv.weight.flatten(), conv.weight.new_zeros(1)])[getattr(self, f"band{i}")]
-            x = F.relu(torch.addmm(conv.bias.repeat_interleave(w.shape[1] // CONV_FILTERS), x, w))
+            x = linear_relu(x, w, conv.bias.repeat_interleave(w.shape[0] // CONV_FILTERS))
         return x
 
 
@@ -922,8 +975,13 @@ class TCNEncoder(nn.Module):
         self.out = nn.Linear(CONV_FILTERS * self.conv.out_len, N_Z)
 
     def forward(self, history):                              # (B, C, T)
+        b, c, t = history.shape
         with encoder_precision(self.precision, history.device.type):
-            z = self.out(self.conv(self.step(history.transpose(1, 2)).transpose(1, 2)))
+            if self.precision == "bf16":   # the per-step MLP as fused GEMM + ReLU over B x T rows
+                x = relu_mlp_bf16(self.step, history.transpose(1, 2).reshape(b * t, c)).reshape(b, t, -1)
+            else:
+                x = self.step(history.transpose(1, 2))
+            z = self.out(self.conv(x.transpose(1, 2)))
         return z.float()
 
 
@@ -984,7 +1042,8 @@ class DMAPActor(nn.Module):
         """K (B, C, N_A), columns summing to 1 over channels, and E = K^T V (B, N_A, N_V)."""
         b, c, t = history.shape
         with encoder_precision(self.precision, history.device.type):   # the softmax stays fp32
-            f = self.features(self.conv(history.reshape(b * c, 1, t))).reshape(b, c, -1)
+            x = self.conv(history.reshape(b * c, 1, t))
+            f = (relu_mlp_bf16(self.features, x) if self.precision == "bf16" else self.features(x)).reshape(b, c, -1)
             k, v = self.key(f).float(), self.value(f).float()
         if self.released:
             K = torch.softmax(k.reshape(b, self.n_a, c), dim=2).transpose(1, 2)

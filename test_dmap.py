@@ -17,6 +17,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
+from torch import nn
 from gymnasium.utils.env_checker import check_env
 
 import dmap
@@ -417,6 +419,25 @@ def test_banded_gemms_equal_conv1d_in_fp32_forward_and_gradients():
         torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-6)
     assert not any(k.startswith("band") for k in conv.state_dict())   # checkpoints hold the Conv1d weights
 
+
+
+def test_fused_linear_relu_has_autograds_values_and_gradients():
+    torch.manual_seed(0)
+    x = torch.randn(300, 24, requires_grad=True)
+    w, b = torch.randn(40, 24, requires_grad=True), torch.randn(40, requires_grad=True)
+    probe = torch.randn(300, 40)
+    results = []
+    for fn in (lambda: F.relu(F.linear(x, w, b)), lambda: dmap.linear_relu(x, w, b)):
+        for t in (x, w, b):
+            t.grad = None
+        y = fn()
+        (y * probe).sum().backward()
+        results.append([y.detach()] + [t.grad.clone() for t in (x, w, b)])
+    for expected, got in zip(*results):
+        torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
+    y = dmap.relu_mlp_bf16(dmap.mlp([24, 16, 8], nn.ReLU()), x)   # the bf16 path: bf16 out, fp32 grads
+    y.float().sum().backward()
+    assert y.dtype == torch.bfloat16 and (y >= 0).all() and w.grad.dtype == torch.float32
 
 @pytest.mark.parametrize("arch", dmap.ENCODER_ARCHS)
 def test_the_bf16_encoder_is_within_one_percent_of_fp32(arch):
