@@ -786,10 +786,21 @@ def precision_reason(arch, precision, device_type):
     return "asked for" if native else f"this {device_type} has no native bf16 (AMX, AVX512-BF16 or CUDA)"
 
 
-def encoder_precision(precision, device_type):
+# bf16 pays off on the update's batches (256 samples: thousands of encoder rows); on the few
+# samples of acting (one per env worker) its casts cost more than it saves (DMAP at 2 samples:
+# 1.24 ms vs 0.72 ms fp32), so smaller batches, acting and eval (EVAL_BATCH) included, run fp32.
+BF16_MIN_BATCH = 64
+
+
+def in_bf16(precision, history):
+    """Whether a history encoder runs this batch in bf16."""
+    return precision == "bf16" and history.shape[0] >= BF16_MIN_BATCH
+
+
+def encoder_precision(bf16, device_type):
     """bf16 autocast for a history encoder: its matmuls and convs in bf16, while the weights, Adam
-    and the losses stay fp32; its output is cast back to fp32. fp32: nothing changes."""
-    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=precision == "bf16")
+    and the losses stay fp32; its output is cast back to fp32. Not bf16: nothing changes."""
+    return torch.autocast(device_type, dtype=torch.bfloat16, enabled=bf16)
 
 
 def mlp(sizes, out_act=None, layer=nn.Linear):
@@ -976,8 +987,9 @@ class TCNEncoder(nn.Module):
 
     def forward(self, history):                              # (B, C, T)
         b, c, t = history.shape
-        with encoder_precision(self.precision, history.device.type):
-            if self.precision == "bf16":   # the per-step MLP as fused GEMM + ReLU over B x T rows
+        bf16 = in_bf16(self.precision, history)
+        with encoder_precision(bf16, history.device.type):
+            if bf16:   # the per-step MLP as fused GEMM + ReLU over B x T rows
                 x = relu_mlp_bf16(self.step, history.transpose(1, 2).reshape(b * t, c)).reshape(b, t, -1)
             else:
                 x = self.step(history.transpose(1, 2))
@@ -1041,9 +1053,10 @@ class DMAPActor(nn.Module):
     def attention(self, history):
         """K (B, C, N_A), columns summing to 1 over channels, and E = K^T V (B, N_A, N_V)."""
         b, c, t = history.shape
-        with encoder_precision(self.precision, history.device.type):   # the softmax stays fp32
+        bf16 = in_bf16(self.precision, history)
+        with encoder_precision(bf16, history.device.type):   # the softmax stays fp32
             x = self.conv(history.reshape(b * c, 1, t))
-            f = (relu_mlp_bf16(self.features, x) if self.precision == "bf16" else self.features(x)).reshape(b, c, -1)
+            f = (relu_mlp_bf16(self.features, x) if bf16 else self.features(x)).reshape(b, c, -1)
             k, v = self.key(f).float(), self.value(f).float()
         if self.released:
             K = torch.softmax(k.reshape(b, self.n_a, c), dim=2).transpose(1, 2)

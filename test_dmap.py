@@ -449,6 +449,9 @@ def test_the_bf16_encoder_is_within_one_percent_of_fp32(arch):
     with torch.no_grad():
         a, b = fp32(obs)[0], bf16(obs)[0]
     assert b.dtype == torch.float32 and 0 < (b - a).norm() / a.norm() < 0.01
+    small = obs_batch("hopper", b=2)                      # acting's few samples run fp32
+    with torch.no_grad():
+        torch.testing.assert_close(bf16(small)[0], fp32(small)[0], atol=0, rtol=0)
     mean, _, _ = bf16(obs)
     mean.sum().backward()                                # fp32 master weights get fp32 gradients
     assert all(p.grad.dtype == torch.float32 for p in bf16.parameters() if p.grad is not None)
