@@ -3572,6 +3572,23 @@ def _timed(fn, min_seconds=1.0, warmup=2):
     return n / (time.perf_counter() - t0)
 
 
+def _interleaved(fns, rounds=9, min_seconds=0.3, warmup=2):
+    """{name: calls/s} of each fn, timed in alternating rounds by this process's CPU time, the
+    median round of each: a drift in the VM's speed, or a process beside it, hits every fn alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    rates = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            n, t0 = 0, time.process_time()
+            while time.process_time() - t0 < min_seconds:
+                fn()
+                n += 1
+            rates[name].append(n / (time.process_time() - t0))
+    return {name: float(np.median(r)) for name, r in rates.items()}
+
+
 def matmul_gflops(n=512):
     a, b = torch.randn(n, n), torch.randn(n, n)
     return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
@@ -3600,9 +3617,10 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
                          f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
             if arch in ENCODER_ARCHS and native_bf16():
                 bf16 = SAC(arch, env_name, precision="bf16")
-                ratio = _timed(lambda: bf16.update(batch)) / rate
-                lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {ratio * rate:7.1f} updates/s = {ratio:.2f}x "
-                             f"fp32 (target >= {BF16_TARGETS[arch]}x)")
+                r = _interleaved({"fp32": lambda: sac.update(batch), "bf16": lambda: bf16.update(batch)})
+                lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
+                             f"{r['bf16'] / r['fp32']:.2f}x fp32 ({r['fp32']:.1f}/s; interleaved rounds, "
+                             f"medians; target >= {BF16_TARGETS[arch]}x)")
     lines.append(bench_joint_controllers())
     return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
 
