@@ -93,9 +93,10 @@ RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "
 ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
 PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
 ENCODER_ARCHS = ("tcn", "rma", "dmap")
-# bf16 by default only where `bench --what update` measured a gain (dmap: 1.95x hopper, 2.5x ant);
-# tcn and rma measured 0.9-1.1x, so they stay fp32 unless --precision bf16 asks
-BF16_BY_DEFAULT = ("dmap",)
+# bf16 by default where `bench --what update` measured a gain (interleaved, quiet machine: dmap
+# 1.84x hopper, 2.02x ant; tcn 1.25x, 1.21x). RMA's phase 2 fits its adapter on batches of
+# rma_batch_size (32), below BF16_MIN_BATCH, so bf16 would change nothing there: it stays fp32.
+BF16_BY_DEFAULT = ("dmap", "tcn")
 # What a config written before a key existed meant (those cells were trained that way).
 LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
                  "time_limit": "bootstrap", "attention": "formula", "precision": "fp32"}
@@ -779,7 +780,7 @@ def precision_reason(arch, precision, device_type):
     if arch not in ENCODER_ARCHS:
         return "no history encoder to run in bf16"
     if arch not in BF16_BY_DEFAULT and precision == "fp32":
-        return "bf16 measured no faster for this arch (bench --what update)"
+        return f"phase 2's batches of {RMA_HPARAMS['rma_batch_size']} are below bf16's {BF16_MIN_BATCH}"
     native = native_bf16(device_type)
     if precision == "bf16":
         return "native bf16 on this " + device_type if native else "asked for, but emulated on this " + device_type
@@ -2439,9 +2440,9 @@ EST_UPDATE_S = {"ant": {"simple": 0.011, "oracle": 0.012, "tcn": 0.016, "dmap": 
                 "half_cheetah": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
                 "walker": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
                 "hopper": {"simple": 0.009, "oracle": 0.010, "tcn": 0.012, "dmap": 0.040}}
-# A bf16 encoder divides those update times (bench --what update, 1 thread: dmap 1.95x hopper,
-# 2.5x ant); RMA's SAC phase is the fp32 Oracle's.
-EST_BF16_SPEEDUP = {"dmap": 1.9}
+# A bf16 encoder divides those update times (bench --what update, 1 thread: dmap 1.84x hopper,
+# 2.02x ant; tcn 1.2x); RMA's SAC phase is the fp32 Oracle's.
+EST_BF16_SPEEDUP = {"dmap": 1.8, "tcn": 1.2}
 EST_STEP_S = 0.0007          # env step + acting, per env step of a trainer
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 

@@ -875,7 +875,7 @@ def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_pat
     assert "precision fp32 (this cpu has no native bf16" in lines[0]
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": True)
     assert [smoke_cfg(arch=a).precision for a in ("oracle", "tcn", "dmap")] == \
-        ["fp32", "fp32", "bf16"]                                    # bf16 only where the bench measured a gain
+        ["fp32", "bf16", "bf16"]                                    # bf16 only where the bench measured a gain
 
 
 def test_threads_default_to_one_per_process():
