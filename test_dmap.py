@@ -1420,9 +1420,12 @@ def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_pa
                    "--bodies", "3", "--test-sigma", str(sigma), "--artifacts", str(tmp_path)).returncode == 0
     assert {p: p.read_bytes() for p in before} == before                # every committed file as it was
     assert dmap.Artifacts(tmp_path).eval_path(dmap.Cell(env_name, arch, sigma, seed), sigma, 3).exists()
-    # --train evaluates a cell trained with an older config as it is: no refusal, no retraining
+    # --train evaluates a trained cell of the profile asked for as it is (an older config's too):
+    # no refusal, no retraining
+    profile = json.loads((COMMITTED.dir(dmap.Cell(env_name, "simple", sigma, 0)) / "meta.json").read_text())["profile"]
     out = run_cli("reproduce", "--train", "--bodies", "2", "--envs", env_name, "--archs", "simple", "--sigmas",
-                  str(sigma), "--seeds", "0", "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
+                  str(sigma), "--seeds", "0", "--profile", profile, "--out", str(tmp_path / "tables"),
+                  "--artifacts", str(tmp_path))
     assert out.returncode == 0 and "[1/1] " + dmap.Cell(env_name, "simple", sigma, 0).label + ": done" in out.stdout
     assert {p: p.read_bytes() for p in before} == before
 
