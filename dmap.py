@@ -779,7 +779,7 @@ def precision_reason(arch, precision, device_type):
     """Why a run has this precision, for its log line."""
     if arch not in ENCODER_ARCHS:
         return "no history encoder to run in bf16"
-    if arch not in BF16_BY_DEFAULT and precision == "fp32":
+    if arch == "rma" and precision == "fp32":
         return f"phase 2's batches of {RMA_HPARAMS['rma_batch_size']} are below bf16's {BF16_MIN_BATCH}"
     native = native_bf16(device_type)
     if precision == "bf16":
@@ -884,13 +884,15 @@ def linear_relu(x, weight, bias):
     return F.relu(F.linear(x, weight, bias))
 
 
-def relu_mlp_bf16(seq, x):
-    """An mlp(..., nn.ReLU) (Linear, ReLU, ..., Linear, ReLU) on x (N, in) in bf16, each layer one
-    fused linear_relu."""
-    x = x.to(torch.bfloat16)
+def relu_mlp(seq, x, bf16):
+    """An mlp(..., nn.ReLU) (Linear, ReLU, ..., Linear, ReLU) on x (..., in): in bf16 each layer
+    one fused linear_relu over the flattened rows; else the module itself, as in fp32 cells."""
+    if not bf16:
+        return seq(x)
+    lead, x = x.shape[:-1], x.reshape(-1, x.shape[-1]).to(torch.bfloat16)
     for linear in seq[::2]:
         x = linear_relu(x, linear.weight, linear.bias)
-    return x
+    return x.reshape(*lead, -1)
 
 
 class TemporalConv(nn.Module):
@@ -987,14 +989,9 @@ class TCNEncoder(nn.Module):
         self.out = nn.Linear(CONV_FILTERS * self.conv.out_len, N_Z)
 
     def forward(self, history):                              # (B, C, T)
-        b, c, t = history.shape
         bf16 = in_bf16(self.precision, history)
-        with encoder_precision(bf16, history.device.type):
-            if bf16:   # the per-step MLP as fused GEMM + ReLU over B x T rows
-                x = relu_mlp_bf16(self.step, history.transpose(1, 2).reshape(b * t, c)).reshape(b, t, -1)
-            else:
-                x = self.step(history.transpose(1, 2))
-            z = self.out(self.conv(x.transpose(1, 2)))
+        with encoder_precision(bf16, history.device.type):   # the per-step MLP over B x T rows
+            z = self.out(self.conv(relu_mlp(self.step, history.transpose(1, 2), bf16).transpose(1, 2)))
         return z.float()
 
 
@@ -1056,8 +1053,7 @@ class DMAPActor(nn.Module):
         b, c, t = history.shape
         bf16 = in_bf16(self.precision, history)
         with encoder_precision(bf16, history.device.type):   # the softmax stays fp32
-            x = self.conv(history.reshape(b * c, 1, t))
-            f = (relu_mlp_bf16(self.features, x) if bf16 else self.features(x)).reshape(b, c, -1)
+            f = relu_mlp(self.features, self.conv(history.reshape(b * c, 1, t)), bf16).reshape(b, c, -1)
             k, v = self.key(f).float(), self.value(f).float()
         if self.released:
             K = torch.softmax(k.reshape(b, self.n_a, c), dim=2).transpose(1, 2)

@@ -420,7 +420,6 @@ def test_banded_gemms_equal_conv1d_in_fp32_forward_and_gradients():
     assert not any(k.startswith("band") for k in conv.state_dict())   # checkpoints hold the Conv1d weights
 
 
-
 def test_fused_linear_relu_has_autograds_values_and_gradients():
     torch.manual_seed(0)
     x = torch.randn(300, 24, requires_grad=True)
@@ -435,9 +434,10 @@ def test_fused_linear_relu_has_autograds_values_and_gradients():
         results.append([y.detach()] + [t.grad.clone() for t in (x, w, b)])
     for expected, got in zip(*results):
         torch.testing.assert_close(got, expected, atol=1e-5, rtol=1e-5)
-    y = dmap.relu_mlp_bf16(dmap.mlp([24, 16, 8], nn.ReLU()), x)   # the bf16 path: bf16 out, fp32 grads
+    y = dmap.relu_mlp(dmap.mlp([24, 16, 8], nn.ReLU()), x, bf16=True)   # bf16 out, fp32 grads
     y.float().sum().backward()
     assert y.dtype == torch.bfloat16 and (y >= 0).all() and w.grad.dtype == torch.float32
+
 
 @pytest.mark.parametrize("arch", dmap.ENCODER_ARCHS)
 def test_the_bf16_encoder_is_within_one_percent_of_fp32(arch):
