@@ -2412,15 +2412,17 @@ def mean_sem(per_seed):
     return float(x.mean()), float(x.std(ddof=1) / np.sqrt(len(x))) if len(x) > 1 else float("nan")
 
 
-def paired_p(per_seed_a, per_seed_b):
-    """Paired t-test across test bodies on per-body means over seeds (SPEC §6)."""
+def paired_test(per_seed_a, per_seed_b):
+    """Paired t-test across test bodies on per-body means over the seeds both have (SPEC §6):
+    (mean per-body difference b - a, p, number of seeds paired)."""
     from scipy.stats import ttest_rel
     seeds = sorted(set(per_seed_a) & set(per_seed_b))
     if not seeds:
-        return float("nan")
+        return float("nan"), float("nan"), 0
     a = np.mean([per_seed_a[s] for s in seeds], axis=0)
     b = np.mean([per_seed_b[s] for s in seeds], axis=0)
-    return float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
+    p = float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
+    return float(np.mean(b - a)), p, len(seeds)
 
 
 # =============================================================================================
@@ -2626,6 +2628,7 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
 # =============================================================================================
 
 P_BOLD = 1e-3
+PAIRED_TEST_LINE = "Paired t-test over the test bodies, on per-body means over the seeds both arms have:"
 MISSING = "—"
 STANDING_SPEED, STANDING_MARK = 0.1, "†"   # median test-body speed (m/s) below which a cell stands
 PAIR_TABLES = {  # label: (archs compared, caption)
@@ -2685,17 +2688,20 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
     if label in PAIR_TABLES:
         archs, caption = PAIR_TABLES[label]
         header = ["σ"] + [f"{ENV_LABELS[e]} {ARCH_LABELS[a]}" for e in envs for a in archs]
-        rows = []
+        rows, tests = [], []
         for sigma in sigmas:
             row = [(f"σ = {sigma}", False)]
             for e in envs:
                 res = [results(e, a, sigma, sigma) for a in archs]
-                p = paired_p(*res) if all(res) else float("nan")
+                diff, p, n = paired_test(*res) if all(res) else (float("nan"), float("nan"), 0)
                 means = [mean_sem(r)[0] if r else None for r in res]
                 best = int(np.argmax(means)) if all(m is not None for m in means) else -1
                 row += [(cell(e, a, sigma, sigma), p < P_BOLD and i == best) for i, a in enumerate(archs)]
+                if n:
+                    tests.append(f"{ENV_LABELS[e]} σ = {sigma}: {ARCH_LABELS[archs[1]]} − {ARCH_LABELS[archs[0]]} = "
+                                 f"{diff:+.0f} per body, p = {p:.2g} ({n} seed(s) paired)")
             rows.append(row)
-        return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
+        return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows, "tests": tests}
     train_sigma, caption = GRID_TABLES[label]
     header = ["Env σ"] + [ARCH_LABELS[a] for a in ALL_ARCH_ORDER]
     rows = []
@@ -2715,10 +2721,13 @@ def render_table(table, fmt):
         lines = [f"**{table['label']}**: {table['caption']}", "",
                  "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
         lines += ["| " + " | ".join(md(*c) for c in row) + " |" for row in rows]
+        if table.get("tests"):
+            lines += ["", PAIRED_TEST_LINE] + [f"- {t}" for t in table["tests"]]
         return "\n".join(lines) + "\n"
     if fmt == "tex":
         def tex(text, bold):
-            text = text.replace("±", r"\pm").replace("σ", r"\sigma").replace(MISSING, "--")
+            text = (text.replace("±", r"\pm").replace("σ", r"\sigma").replace(MISSING, "--")
+                    .replace(" m/s", r"\,\mathrm{m/s}").replace(f" {STANDING_MARK}", r"^{\dagger}"))
             return f"$\\mathbf{{{text}}}$" if bold else f"${text}$"
         caption = table["caption"].replace("σ", r"$\sigma$")
         lines = [r"\begin{table}[ht!]", f"  \\caption{{{caption}}}",
@@ -2726,7 +2735,9 @@ def render_table(table, fmt):
                  f"  \\begin{{tabular}}{{l{'r' * (len(header) - 1)}}}", r"  \toprule",
                  "  " + " & ".join(h.replace("σ", r"$\sigma$") for h in header) + r" \\", r"  \midrule"]
         lines += ["  " + " & ".join(tex(*c) for c in row) + r" \\" for row in rows]
-        lines += [r"  \bottomrule", r"  \end{tabular}", r"\end{table}"]
+        lines += [r"  \bottomrule", r"  \end{tabular}"]
+        lines += [f"  % {t}" for t in ([PAIRED_TEST_LINE] + table["tests"] if table.get("tests") else [])]
+        lines += [r"\end{table}"]
         return "\n".join(lines) + "\n"
     if fmt == "csv":
         import csv
@@ -2736,6 +2747,8 @@ def render_table(table, fmt):
         writer.writerow(header + ["bold"])
         for row in rows:
             writer.writerow([c[0] for c in row] + [";".join(h for h, c in zip(header, row) if c[1])])
+        for t in table.get("tests", []):          # one line per comparison, below the table
+            writer.writerow([PAIRED_TEST_LINE, t])
         return buf.getvalue()
     raise DmapError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
 

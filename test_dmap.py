@@ -1046,6 +1046,9 @@ steps is a body that stands still).
 | σ | Hopper TCN | Hopper DMAP |
 |---|---|---|
 | σ = 0.3 | 1014 ± 14, 0.02 m/s † | **1028 ± 14, 0.45 m/s** |
+
+Paired t-test over the test bodies, on per-body means over the seeds both arms have:
+- Hopper σ = 0.3: DMAP − TCN = +14 per body, p = 1.3e-09 (2 seed(s) paired)
 """
 
 
@@ -1053,10 +1056,13 @@ def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 12.0})
     table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
     assert dmap.render_table(table, "md") == EXPECTED_TCN_DMAP
+    tex, csv = dmap.render_table(table, "tex"), dmap.render_table(table, "csv")
+    assert r"$1014 \pm 14, 0.02\,\mathrm{m/s}^{\dagger}$" in tex and "  % Hopper σ = 0.3: DMAP − TCN = +14" in tex
+    assert csv.splitlines()[-1].endswith('"Hopper σ = 0.3: DMAP − TCN = +14 per body, p = 1.3e-09 (2 seed(s) paired)"')
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 2.0})   # a small gap: p > 0.001, no bold
     table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
     res = [dmap.Artifacts(tmp_path).results(dmap.Cell("hopper", a, 0.3, 0), [0, 1], 0.3) for a in ("tcn", "dmap")]
-    assert dmap.paired_p(*res) > 1e-3 and not any(bold for _, bold in table["rows"][0])
+    assert dmap.paired_test(*res)[1] > 1e-3 and not any(bold for _, bold in table["rows"][0])
     compared = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
     assert "(paper 1368 ± 20)" in compared["rows"][0][1][0]   # the paper's Hopper TCN at sigma 0.3
 
@@ -1329,8 +1335,11 @@ def test_table_cells_from_result_files(tmp_path):
     assert simple_cell == (f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}, speed —", False)
     p = stats.ttest_rel((data["simple", 0] + data["simple", 1]) / 2,
                         (data["oracle", 0] + data["oracle", 1]) / 2).pvalue
-    assert dmap.paired_p({0: data["simple", 0], 1: data["simple", 1]},
-                         {0: data["oracle", 0], 1: data["oracle", 1]}) == pytest.approx(p)
+    diff, p_ours, n = dmap.paired_test({0: data["simple", 0], 1: data["simple", 1]},
+                                       {0: data["oracle", 0], 1: data["oracle", 1]})
+    assert p_ours == pytest.approx(p) and n == 2
+    assert diff == pytest.approx(np.mean(data["oracle", 0] + data["oracle", 1] - data["simple", 0] - data["simple", 1]) / 2)
+    assert f"Hopper σ = 0.3: Oracle − Simple = {diff:+.0f} per body, p = {p:.2g} (2 seed(s) paired)" in table["tests"]
     assert p < 1e-3 and oracle_cell[1] is True
     partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
     assert "(2/3 seeds)" in partial["rows"][0][1][0]
