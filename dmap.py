@@ -3631,7 +3631,7 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
                 lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
                              f"{r['bf16'] / r['fp32']:.2f}x fp32 ({r['fp32']:.1f}/s; interleaved rounds, "
                              f"medians; target >= {BF16_TARGETS[arch]}x)")
-    lines.append(bench_joint_controllers())
+    lines += [bench_joint_controllers(), bench_mlp_bf16()]
     return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
 
 
@@ -3689,6 +3689,29 @@ def bench_joint_controllers(env_name="ant", batch_size=256):
     g, l = _timed(run_grouped), _timed(run_loop)
     return (f"joint controllers {env_name} ({n_a} joints, batch {batch_size}): batched {g:.0f}/s, "
             f"python loop {l:.0f}/s, speed-up {g / l:.1f}x (target >= 3x)")
+
+
+def bench_mlp_bf16(env_name="hopper", batch_size=256):
+    """The Oracle's twin critics and actor MLP, forward + backward, fp32 against bf16 autocast
+    (interleaved): whether bf16 pays beyond the encoders (issue 15 asked the bench to decide)."""
+    sac, batch = SAC("oracle", env_name), random_batch(env_name, batch_size)
+    obs = pick(batch["obs"], sac.critic)
+
+    def critic(bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            q = sac.critic(obs, batch["action"])
+        q.float().sum().backward()
+
+    def actor(bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            mean, log_std, _ = sac.actor(obs)
+        (mean.float().sum() + log_std.float().sum()).backward()
+    r = _interleaved({"critic fp32": lambda: critic(False), "critic bf16": lambda: critic(True),
+                      "actor fp32": lambda: actor(False), "actor bf16": lambda: actor(True)})
+    return (f"MLPs {env_name} batch {batch_size}, bf16 autocast vs fp32 (forward + backward, interleaved): "
+            f"twin critics {r['critic bf16'] / r['critic fp32']:.2f}x, Oracle actor {r['actor bf16'] / r['actor fp32']:.2f}x; "
+            "they stay fp32 (bf16 pays off on the encoders' thousands of rows, not on these 256-row MLPs, "
+            "and a bf16 Q keeps 8 significant bits: steps of 1 at Q ~ 200, more than a typical TD error)")
 
 
 def bench_train(steps=3000, learning_starts=1000):
