@@ -2583,6 +2583,47 @@ def start_ray(address):
     return ray
 
 
+PROGRESS_EVERY_S = 600   # how often a grid logs the cells being trained (a DMAP cell takes hours)
+
+
+def training_progress(d):
+    """A run's last curve row, in words: SAC's env steps, return and speed, or RMA phase 2's
+    round and student return; None before its first row."""
+    try:
+        lines = (Path(d) / "curve.csv").read_text().splitlines()
+        row = dict(zip(lines[0].split(","), map(float, lines[-1].split(","))))
+    except (OSError, IndexError, ValueError):
+        return None
+    if "round" in row:
+        return f"RMA phase 2 round {row['round']:.0f}, {row['samples']:,.0f} samples, student return {row['student_return']:.0f}"
+    return (f"{row['env_step']:,.0f} env steps, {row['updates']:,.0f} updates, {row['wall_s'] / 3600:.1f} h; "
+            f"training return {row['train_return']:.0f}, {row['train_speed']:.2f} m/s")
+
+
+@contextlib.contextmanager
+def _heartbeat(root, cells, log, every):
+    """Every `every` s, one line per cell whose curve grew since the last line: a grid's cells
+    train for hours without a word otherwise. A thread in the driver that only reads files."""
+    import threading
+    done = threading.Event()
+
+    def beat():
+        since = time.time()
+        while not done.wait(every):
+            for c in cells:
+                curve = Artifacts(root).dir(c) / "curve.csv"
+                if curve.exists() and curve.stat().st_mtime >= since and (p := training_progress(curve.parent)):
+                    log(f"  {c.label}: {p}")
+            since = time.time()
+    thread = threading.Thread(target=beat, name="grid-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join()
+
+
 def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, executor="local",
              cpus_per_cell=1):
     """Fill the cells (train + eval, or eval only); {cell: error} of the ones that failed.
@@ -2595,7 +2636,7 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
                     key=lambda c: -estimate_cpu_s(c, profile))
              for second in (False, True)]   # longest first: the last cells to finish are short
     failed, done, total, stopped = {}, 0, len(cells), []
-    with _stop_signals() as stop, _progress(True, total, "cells") as bar:
+    with _stop_signals() as stop, _progress(True, total, "cells") as bar, _heartbeat(root, cells, log, PROGRESS_EVERY_S):
         for wave in waves:
             tasks = [(root, c, profile, n_bodies, train_missing) for c in wave]
             outcomes = _ray_map(tasks, cpus_per_cell, stop) if executor == "ray" else _local_map(tasks, jobs, stop)
