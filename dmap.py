@@ -3736,16 +3736,15 @@ def bench_mlp_bf16(env_name="hopper", batch_size=256):
     """The Oracle's twin critics and actor MLP, forward + backward, fp32 against bf16 autocast
     (interleaved): whether bf16 pays beyond the encoders (issue 15 asked the bench to decide)."""
     sac, batch = SAC("oracle", env_name), random_batch(env_name, batch_size)
-    obs = pick(batch["obs"], sac.critic)
 
     def critic(bf16):
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            q = sac.critic(obs, batch["action"])
+            q = sac.critic(pick(batch["obs"], sac.critic), batch["action"])
         q.float().sum().backward()
 
     def actor(bf16):
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            mean, log_std, _ = sac.actor(obs)
+            mean, log_std, _ = sac.actor(pick(batch["obs"], sac.actor))
         (mean.float().sum() + log_std.float().sum()).backward()
     r = _interleaved({"critic fp32": lambda: critic(False), "critic bf16": lambda: critic(True),
                       "actor fp32": lambda: actor(False), "actor bf16": lambda: actor(True)})
