@@ -2586,34 +2586,39 @@ def start_ray(address):
 PROGRESS_EVERY_S = 600   # how often a grid logs the cells being trained (a DMAP cell takes hours)
 
 
-def training_progress(d):
-    """A run's last curve row, in words: SAC's env steps, return and speed, or RMA phase 2's
-    round and student return; None before its first row."""
+def training_progress(d, cfg):
+    """A run's last curve row against its config, in words: SAC's env steps, return and speed, or
+    RMA phase 2's round and student return; None before its first row."""
     try:
         lines = (Path(d) / "curve.csv").read_text().splitlines()
         row = dict(zip(lines[0].split(","), map(float, lines[-1].split(","))))
     except (OSError, IndexError, ValueError):
         return None
-    if "round" in row:
-        return f"RMA phase 2 round {row['round']:.0f}, {row['samples']:,.0f} samples, student return {row['student_return']:.0f}"
-    return (f"{row['env_step']:,.0f} env steps, {row['updates']:,.0f} updates, {row['wall_s'] / 3600:.1f} h; "
-            f"training return {row['train_return']:.0f}, {row['train_speed']:.2f} m/s")
+    if "round" in row:   # rounds count from 0
+        return (f"RMA phase 2 round {row['round'] + 1:.0f} of {cfg.rma_rounds}, {row['samples']:,.0f} samples, "
+                f"student return {row['student_return']:.0f}")
+    return (f"{row['env_step']:,.0f} of {cfg.env_steps:,} env steps, {row['updates']:,.0f} updates, "
+            f"{row['wall_s'] / 3600:.1f} h; training return {row['train_return']:.0f}, {row['train_speed']:.2f} m/s")
 
 
 @contextlib.contextmanager
-def _heartbeat(root, cells, log, every):
+def _heartbeat(root, cells, profile, log, every):
     """Every `every` s, one line per cell whose curve grew since the last line: a grid's cells
     train for hours without a word otherwise. A thread in the driver that only reads files."""
     import threading
     done = threading.Event()
+    # what filling the cells trains: dmap-ne's DMAP cell, RMA's Oracle cell too, each once
+    trained = list(dict.fromkeys(t for c in cells for t in (c.needs, c.source) if t is not None))
 
     def beat():
         since = time.time()
         while not done.wait(every):
-            for c in cells:
-                curve = Artifacts(root).dir(c) / "curve.csv"
-                if curve.exists() and curve.stat().st_mtime >= since and (p := training_progress(curve.parent)):
-                    log(f"  {c.label}: {p}")
+            for c in trained:
+                d = Artifacts(root).dir(c)
+                with contextlib.suppress(OSError):
+                    if (d / "curve.csv").stat().st_mtime >= since and (
+                            p := training_progress(d, TrainConfig.for_cell(c, profile))):
+                        log(f"  {c.label}: {p}")
             since = time.time()
     thread = threading.Thread(target=beat, name="grid-heartbeat", daemon=True)
     thread.start()
@@ -2636,7 +2641,7 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
                     key=lambda c: -estimate_cpu_s(c, profile))
              for second in (False, True)]   # longest first: the last cells to finish are short
     failed, done, total, stopped = {}, 0, len(cells), []
-    with _stop_signals() as stop, _progress(True, total, "cells") as bar, _heartbeat(root, cells, log, PROGRESS_EVERY_S):
+    with _stop_signals() as stop, _progress(True, total, "cells") as bar, _heartbeat(root, cells, profile, log, PROGRESS_EVERY_S):
         for wave in waves:
             tasks = [(root, c, profile, n_bodies, train_missing) for c in wave]
             outcomes = _ray_map(tasks, cpus_per_cell, stop) if executor == "ray" else _local_map(tasks, jobs, stop)

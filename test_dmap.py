@@ -1182,15 +1182,16 @@ def test_a_grid_logs_the_cells_being_trained(tmp_path):
     dmap.write_atomic(dmap.Artifacts(tmp_path).dir(idle) / "curve.csv",   # written before the grid began
                       "round,env_step,samples,student_return,regression_loss\n3,9,1200,610.3,0.01\n")
     lines = []
-    with dmap._heartbeat(tmp_path, [growing, idle, dmap.Cell("hopper", "tcn", 0.3, 0)], lines.append, 0.1):
+    with dmap._heartbeat(tmp_path, [growing, idle, dmap.Cell("hopper", "tcn", 0.3, 0)], "medium", lines.append, 0.1):
         time.sleep(0.05)
         dmap.write_atomic(dmap.Artifacts(tmp_path).dir(growing) / "curve.csv",
                           "env_step,wall_s,updates,episodes,train_return,train_speed\n10000,720,2500,40,871.6,0.35\n")
         time.sleep(0.3)
-    assert lines and set(lines) == {"  hopper/dmap/sigma0.3/seed0: 10,000 env steps, 2,500 updates, 0.2 h; "
-                                    "training return 872, 0.35 m/s"}
-    assert dmap.training_progress(dmap.Artifacts(tmp_path).dir(idle)) == \
-        "RMA phase 2 round 3, 1,200 samples, student return 610"
+    assert lines and set(lines) == {"  hopper/dmap/sigma0.3/seed0: 10,000 of 1,000,000 env steps, 2,500 updates, "
+                                    "0.2 h; training return 872, 0.35 m/s"}
+    rma = dmap.TrainConfig.for_cell(idle, "medium")
+    assert dmap.training_progress(dmap.Artifacts(tmp_path).dir(idle), rma) == \
+        f"RMA phase 2 round 4 of {rma.rma_rounds}, 1,200 samples, student return 610"
 
 
 def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
