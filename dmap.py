@@ -46,6 +46,8 @@ SIGMAS_TRAIN = (0.1, 0.3, 0.5)          # training perturbation levels of the pa
 SIGMAS_TEST = (0.1, 0.3, 0.5, 0.7)      # test perturbation levels (IID and OOD)
 TESTSET_SIZE = 100                      # fixed held-out bodies per (env, sigma)
 MAX_EPISODE_STEPS = 1000
+MAX_SEED = 2**31 - 1    # seeds feed torch, numpy and the env workers' resets (seed + worker offsets)
+MAX_NUM_ENVS = 256      # env worker processes of one trainer
 ROOT = Path(__file__).resolve().parent
 TESTSET_DIR = ROOT / "artifacts" / "testsets"
 # Test bodies come from this entropy; training seeds are small integers, so the streams differ.
@@ -104,7 +106,7 @@ NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not cha
 
 
 class DmapError(ValueError):
-    """Bad input or a corrupt file: the CLI prints the message as one line and exits 2."""
+    """Bad input or a corrupt file: the CLI prints the message as one line and exits 1."""
 
 
 def check_choice(name, value, allowed):
@@ -1532,8 +1534,8 @@ class Cell:
         check_env_name(self.env)
         check_choice("arch", self.arch, ARCHS)
         object.__setattr__(self, "sigma", check_sigma(self.sigma))
-        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or self.seed < 0:
-            raise DmapError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or not 0 <= self.seed <= MAX_SEED:
+            raise DmapError(f"seed must be an integer in 0..{MAX_SEED}, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
 
     @property
@@ -1555,9 +1557,13 @@ def flag(name):
     return "--" + name.replace("_", "-")
 
 
-def check_positive(name, value, integer=True):
-    if value is None or value <= 0 or (integer and int(value) != value):
-        raise DmapError(f"{flag(name)} must be a positive {'integer' if integer else 'number'}, got {value}")
+def check_positive(name, value, integer=True, at_most=None):
+    """A positive finite number (an integer if asked), at most `at_most`: NaN and inf fail here,
+    not hours later inside the optimiser."""
+    if value is None or not math.isfinite(value) or value <= 0 or (integer and int(value) != value):
+        raise DmapError(f"{flag(name)} must be a positive {'integer' if integer else 'finite number'}, got {value}")
+    if at_most is not None and value > at_most:
+        raise DmapError(f"{flag(name)} must be at most {at_most}, got {value}")
     return value
 
 
@@ -1642,15 +1648,17 @@ class TrainConfig:
 
     def __post_init__(self):
         Cell(self.env, self.arch, self.sigma, self.seed)
-        for key in ("env_steps", "num_envs", "buffer_size", "batch_size", "log_every", "checkpoint_every"):
+        for key in ("env_steps", "buffer_size", "batch_size", "log_every", "checkpoint_every"):
             check_positive(key, getattr(self, key))
+        check_positive("num_envs", self.num_envs, at_most=MAX_NUM_ENVS)
         for key in ("utd", "lr", "tau", "adam_eps"):
             check_positive(key, getattr(self, key), integer=False)
-        if self.learning_starts < 0:
-            raise DmapError(f"--learning-starts must be >= 0, got {self.learning_starts}")
         if self.env_steps % self.num_envs:
             raise DmapError(f"--env-steps {self.env_steps} must be a multiple of --num-envs {self.num_envs} "
                             "(each step advances every env worker)")
+        if not 0 <= self.learning_starts < self.env_steps:
+            raise DmapError(f"--learning-starts must be in 0..{self.env_steps - 1} (below --env-steps: "
+                            f"random steps before the first update), got {self.learning_starts}")
         for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS}).items():
             if getattr(self, key) is not None:
                 check_choice(key, getattr(self, key), allowed)
@@ -3240,6 +3248,9 @@ class Cli(click.Group):
                                        "point --artifacts / --out elsewhere)") from None
 
 
+MAX_LIST = 10_000   # seeds in one --seeds range: a typo like 0-1000000000 is an error, not a hang
+
+
 def _list(text, cast, allowed=None, what="value"):
     items = [x.strip() for x in text.split(",") if x.strip()]
     out = []
@@ -3249,6 +3260,8 @@ def _list(text, cast, allowed=None, what="value"):
             if not (len(bounds) <= 2 and all(b.isascii() and b.isdigit() for b in bounds)) \
                     or int(bounds[0]) > int(bounds[-1]):
                 raise DmapError(f"bad {what} {x!r}: give non-negative integers, a range like 0-4 or a list like 0,1,2")
+            if int(bounds[-1]) - int(bounds[0]) >= MAX_LIST:
+                raise DmapError(f"{what} range {x!r} is longer than {MAX_LIST}")
             out += list(range(int(bounds[0]), int(bounds[-1]) + 1))
             continue
         try:
@@ -3261,6 +3274,13 @@ def _list(text, cast, allowed=None, what="value"):
     if not out:
         raise DmapError(f"empty list of {what}s")
     return list(dict.fromkeys(out))   # 0,0 or 0-2,1 would run a cell twice
+
+
+def check_artifacts(artifacts, hint=""):
+    """A command that reads cached cells needs their directory (an empty --artifacts is the cwd)."""
+    if not artifacts or not Path(artifacts).is_dir():
+        raise DmapError(f"--artifacts {artifacts!r} does not exist: give the directory of the cached cells{hint}")
+    return artifacts
 
 
 ARTIFACTS_OPTION = click.option("--artifacts", type=click.Path(file_okay=False), show_default=True,
@@ -3338,6 +3358,8 @@ def _eval_options(fn):
 
 def _evaluate(env_name, arch, sigma, seed, test_sigmas, n_bodies, jobs, force, artifacts):
     check_env_name(env_name)
+    check_positive("jobs", jobs)
+    check_artifacts(artifacts)
     test_sigmas = _list(test_sigmas, float, SIGMAS_TEST, "test sigma")
     written = evaluate_cell(artifacts, Cell(env_name, arch, sigma, seed), test_sigmas, jobs, force, n_bodies,
                             log=click.echo)
@@ -3398,18 +3420,20 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
     formats = _list(formats, str, FORMATS, "format")
     labels = _list(tables, str, TABLES, "table")
     check_positive("jobs", jobs)
-    if not Path(artifacts).is_dir() and not train_missing:
-        raise DmapError(f"--artifacts {artifacts} does not exist: give the directory of the cached cells "
-                        "(or add --train to create it and train into it)")
+    if not train_missing:
+        check_artifacts(artifacts, " (or add --train to create it and train into it)")
     report = reproduce_grid(artifacts, envs, archs, sigmas, seeds, profile, n_bodies, train_missing, jobs, executor,
                             address, cpus_per_cell, labels, compare_paper, log=click.echo)
-    out, unwritable = Path(out) if out else Path(artifacts) / "tables", None
+    out_given, unwritable = out is not None, None
+    out = Path(out) if out_given else Path(artifacts) / "tables"
     for label, table in report.tables.items():
         for fmt in formats:
             if unwritable is None:
                 try:
                     write_atomic(out / f"{label.split(':')[1]}.{fmt}", render_table(table, fmt))
                 except OSError as e:   # read-only artifacts (a shared or mounted copy): print only
+                    if out_given:      # but a directory the user named must take them
+                        raise
                     unwritable = e.strerror or str(e)
         click.echo("\n" + render_table(table, "md"))
     if report.missing and not train_missing:

@@ -911,8 +911,18 @@ def test_train_config_owns_the_options_and_the_keys_of_each_arch():
     simple = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "simple", 0.3, 0), "quick").as_dict()
     assert "attention" not in simple and simple["gamma"] == 0.995 and simple["env_steps"] == 200_000
     assert dmap.TrainConfig.for_cell(dmap.Cell("hopper", "rma", 0.3, 0), "smoke").rma_rounds == 2
-    with pytest.raises(dmap.DmapError, match="--utd must be a positive number"):
+    with pytest.raises(dmap.DmapError, match="--utd must be a positive finite number"):
         dataclasses.replace(dmap_cfg, utd=0)                                  # every config is validated
+    for bad, message in (({"utd": float("nan")}, "--utd must be a positive finite"),   # not hours later
+                         ({"adam_eps": float("inf")}, "--adam-eps must be a positive finite"),
+                         ({"num_envs": 1000}, "--num-envs must be at most 256"),
+                         ({"learning_starts": dmap_cfg.env_steps}, "--learning-starts must be in 0..")):
+        with pytest.raises(dmap.DmapError, match=message):
+            dataclasses.replace(dmap_cfg, **bad)
+    with pytest.raises(dmap.DmapError, match="seed must be an integer in 0..2147483647"):
+        dmap.Cell("hopper", "dmap", 0.3, 10**23)                          # torch.manual_seed would overflow
+    with pytest.raises(dmap.DmapError, match="longer than 10000"):
+        dmap._list("0-1000000000", int, what="seed")                       # a typo, not a hang
 
 
 def test_train_bad_input_is_one_clear_line(tmp_path):
@@ -1288,6 +1298,7 @@ def test_bad_files_and_flags_are_one_error_line(tmp_path):
     for seeds in ("-1", "0-", "1-3-5", "2-1", "a"):
         fails("reproduce", f"--seeds={seeds}", "--artifacts", str(tmp_path), message="bad seed")
     fails("reproduce", "--artifacts", str(tmp_path / "mistyped"), message="does not exist")
+    fails("eval", "--env", "hopper", "--arch", "dmap", "--artifacts", str(tmp_path / "mistyped"), message="does not exist")
     assert not (tmp_path / "mistyped").exists()
     smoke = ["train", "--env", "hopper", "--arch", "simple", "--sigma", "0.3", "--profile", "smoke",
              "--artifacts", str(tmp_path)]
@@ -1332,6 +1343,8 @@ def test_read_only_artifacts_still_print_the_tables(tmp_path, monkeypatch):
     elsewhere = tmp_path.parent / (tmp_path.name + "_tables")
     out = CliRunner().invoke(dmap.cli, args + ["--out", str(elsewhere)])
     assert out.exit_code == 0 and (elsewhere / "simple_oracle.md").exists()
+    named = CliRunner().invoke(dmap.cli, args + ["--out", str(tmp_path / "mine")])   # a directory asked for: an error
+    assert named.exit_code == 1 and "Read-only file system" in named.output and "tables printed only" not in named.output
 
 
 def test_table_cells_from_result_files(tmp_path):
