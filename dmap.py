@@ -3420,6 +3420,10 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
     formats = _list(formats, str, FORMATS, "format")
     labels = _list(tables, str, TABLES, "table")
     check_positive("jobs", jobs)
+    if executor == "local" and address is not None:
+        raise DmapError("--address is the Ray cluster's: it needs --executor ray")
+    if executor == "ray" and jobs != 1:
+        raise DmapError("--jobs is the local executor's: Ray runs every cell it has CPUs for (--cpus-per-cell each)")
     if not train_missing:
         check_artifacts(artifacts, " (or add --train to create it and train into it)")
     report = reproduce_grid(artifacts, envs, archs, sigmas, seeds, profile, n_bodies, train_missing, jobs, executor,

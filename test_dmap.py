@@ -1283,7 +1283,7 @@ def test_reproduce_without_results_marks_every_cell_missing(tmp_path):
 
 def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
     for args in (["reproduce", "--envs", "mouse"], ["reproduce", "--format", "xls"],
-                 ["reproduce", "--sigmas", "0.2"], ["testsets"]):
+                 ["reproduce", "--sigmas", "0.2"], ["reproduce", "--address", "auto"], ["testsets"]):
         out = run_cli(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run_cli(*args)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert out.stderr.strip().startswith("Error:") and len(out.stderr.strip().splitlines()) == 1
