@@ -2342,11 +2342,11 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
 
     dmap-ne reads the dmap cell's weights with every e_j zeroed; its files go to the dmap-ne cell.
     Already evaluated test sigmas are skipped (after their checksum is checked) unless force."""
+    check_positive("jobs", jobs)    # before the policy loads: a bad flag, not a missing cell
     artifacts = Artifacts(root)
     env_name, arch, source = cell.env, cell.arch, artifacts.dir(cell.source)
     actor, _ = load_policy(source)   # checked against meta.json once, shared by every chunk
     meta = json.loads((source / "meta.json").read_text())
-    check_positive("jobs", jobs)
     written, code = [], code_version()
     for test_sigma in test_sigmas:
         path = artifacts.eval_path(cell, test_sigma, n_bodies)
@@ -3358,7 +3358,6 @@ def _eval_options(fn):
 
 def _evaluate(env_name, arch, sigma, seed, test_sigmas, n_bodies, jobs, force, artifacts):
     check_env_name(env_name)
-    check_positive("jobs", jobs)
     check_artifacts(artifacts)
     test_sigmas = _list(test_sigmas, float, SIGMAS_TEST, "test sigma")
     written = evaluate_cell(artifacts, Cell(env_name, arch, sigma, seed), test_sigmas, jobs, force, n_bodies,
