@@ -1327,6 +1327,16 @@ class SumTree:
         self.set(torch.arange(self.n, device=self.tree.device), leaves.to(self.tree.device))
 
 
+def memory_bytes(device):
+    """The device's memory in bytes (the machine's RAM for the CPU); None where it can't be read."""
+    try:
+        if device.type == "cuda":
+            return torch.cuda.get_device_properties(device).total_memory
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError, RuntimeError):
+        return None
+
+
 class Replay:
     """Each transition stored once, one stream per env worker; H(t) gathered by index (SPEC §4).
 
@@ -1345,6 +1355,10 @@ class Replay:
                             f"{(2 * T + 1) * n_envs}")
         shapes = {"pair": (n_s + n_a,), "next_state": (n_s,), "reward": (), "terminated": (),
                   "morphology": (n_p,), "k": ()}
+        need = n_envs * self.cap * (4 * sum(math.prod(v) for v in shapes.values()) + (16 if prioritized else 0))
+        if need > (have := memory_bytes(self.device) or math.inf):   # torch's own error names no flag
+            raise DmapError(f"--buffer-size {capacity} needs {need / 2**30:.1f} GiB of replay, more than the "
+                            f"{have / 2**30:.1f} GiB of this {self.device.type}")
         self.data = {key: torch.zeros((n_envs, self.cap) + shape, device=self.device,
                                       dtype=torch.int32 if key == "k" else torch.float32)
                      for key, shape in shapes.items()}

@@ -933,7 +933,8 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
                           (["--env", "hopper", "--arch", "simple", "--sigma", "1.0"], "sigma"),
                           (["--env", "hopper", "--arch", "simple", "--env-steps", "0"], "--env-steps"),
                           (["--env", "hopper", "--arch", "simple", "--env-steps", "1"], "multiple of --num-envs"),
-                          (["--env", "hopper", "--arch", "simple", "--utd", "-1"], "utd")):
+                          (["--env", "hopper", "--arch", "simple", "--utd", "-1"], "utd"),
+                          (["--env", "hopper", "--arch", "simple", "--buffer-size", str(10**12)], "GiB of replay")):
         out = run_cli(*base, *args)
         assert out.returncode != 0 and "Traceback" not in out.stderr, args
         assert len(out.stderr.strip().splitlines()) == 1 and message in out.stderr, (args, out.stderr)
