@@ -2463,7 +2463,11 @@ EST_UPDATE_S = {"ant": {"simple": 0.011, "oracle": 0.012, "tcn": 0.016, "dmap": 
 # A bf16 encoder divides those update times (bench --what update, 1 thread: dmap 1.84x hopper,
 # 2.02x ant; tcn 1.2x); RMA's SAC phase is the fp32 Oracle's.
 EST_BF16_SPEEDUP = {"dmap": 1.8, "tcn": 1.2}
-EST_STEP_S = 0.0007          # env step + acting, per env step of a trainer
+# Fitted to the medium Hopper cells, trained two side by side on the 2 cores (each trainer with
+# its 2 env workers): an env step (+ acting, replay) took 1.0-1.6 ms before learning started, and
+# the updates 1.6x (DMAP) to 2.0x (Simple) the bench's quiet-core times over the whole run.
+EST_STEP_S = 0.0012
+EST_SHARED_CORES = 1.7
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
 
@@ -2478,7 +2482,7 @@ def estimate_cpu_s(cell, profile, n_bodies=TESTSET_SIZE):
     update_s = EST_UPDATE_S[env_name][base]
     if default_precision(base) == "bf16":
         update_s /= EST_BF16_SPEEDUP.get(base, 1.0)
-    sac = budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s) + eval_s
+    sac = budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s * EST_SHARED_CORES) + eval_s
     if arch == "rma":
         rma = RMA_PROFILES[profile]
         sac += rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
