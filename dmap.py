@@ -1957,6 +1957,19 @@ def curve_csv(rows):
     return "\n".join(lines) + "\n"
 
 
+def read_curve(path):
+    """curve.csv (SAC or RMA phase 2) as a structured array; a truncated or edited file is one
+    clear error."""
+    try:
+        curve = np.genfromtxt(path, delimiter=",", names=True, invalid_raise=True)
+        if curve.dtype.names is None or not {"env_step", "round"} & set(curve.dtype.names):
+            raise ValueError("neither an env_step nor a round column")
+        return np.atleast_1d(curve)
+    except (OSError, ValueError) as e:
+        raise DmapError(f"{path} is corrupt ({str(e).splitlines()[0]}): it is rewritten by training; retrain "
+                        "the cell with --force, or restore it from git") from None
+
+
 class RNG:
     """torch's generators and, if given, a numpy generator: one part of a checkpoint."""
 
@@ -2615,12 +2628,11 @@ PROGRESS_EVERY_S = 600   # how often a grid logs the cells being trained (a DMAP
 def training_progress(d, cfg):
     """A run's last curve row against its config, in words: SAC's env steps, return and speed, or
     RMA phase 2's round and student return; None before its first row."""
-    try:
-        lines = (Path(d) / "curve.csv").read_text().splitlines()
-        row = dict(zip(lines[0].split(","), map(float, lines[-1].split(","))))
-    except (OSError, IndexError, ValueError):
+    try:   # a curve being replaced, or not yet written
+        row = read_curve(Path(d) / "curve.csv")[-1]
+    except (DmapError, IndexError):
         return None
-    if "round" in row:   # rounds count from 0
+    if "round" in row.dtype.names:   # rounds count from 0
         return (f"RMA phase 2 round {row['round'] + 1:.0f} of {cfg.rma_rounds}, {row['samples']:,.0f} samples, "
                 f"student return {row['student_return']:.0f}")
     return (f"{row['env_step']:,.0f} of {cfg.env_steps:,} env steps, {row['updates']:,.0f} updates, "
@@ -2909,18 +2921,6 @@ def legend(ax, **kw):
     """A legend only where something is labelled (matplotlib warns on an empty one)."""
     if ax.get_legend_handles_labels()[0]:
         ax.legend(**kw)
-
-
-def read_curve(path):
-    """curve.csv as a structured array; a truncated or edited file is one clear error."""
-    try:
-        curve = np.genfromtxt(path, delimiter=",", names=True, invalid_raise=True)
-        if curve.dtype.names is None or "env_step" not in curve.dtype.names:
-            raise ValueError("no env_step column")
-        return np.atleast_1d(curve)
-    except (OSError, ValueError) as e:
-        raise DmapError(f"{path} is corrupt ({str(e).splitlines()[0]}): it is rewritten by training; retrain "
-                        "the cell with --force, or restore it from git") from None
 
 
 def _trained(ctx, env_name, arch, sigma):
