@@ -19,6 +19,7 @@ import io
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -1708,10 +1709,10 @@ def net_options(cfg):
     return {"attention": cfg.get("attention", "formula"), "precision": cfg.get("precision", "fp32")}
 
 
-def config_diff(stored, wanted):
+def config_diff(stored, wanted, ignore=()):
     """The keys whose values differ; a key the stored config predates takes its legacy value."""
     stored = {k: v for k, v in LEGACY_CONFIG.items() if k in wanted} | stored
-    keys = (set(stored) | set(wanted)) - set(NOT_IN_CONFIG_IDENTITY)
+    keys = (set(stored) | set(wanted)) - set(NOT_IN_CONFIG_IDENTITY) - set(ignore)
     return sorted(k for k in keys if stored.get(k) != wanted.get(k))
 
 
@@ -1781,18 +1782,19 @@ def load_policy(d):
 
 
 def load_eval(path, env_name, test_sigma, field="returns"):
-    """(per-body values of `field`, profile) of one eval file, refused when its test set is no
-    longer ours; the values are None for a field the file lacks (speeds before they were kept)."""
+    """(per-body values of `field`, the checksum of the policy evaluated) of one eval file,
+    refused when its test set is no longer ours; the values are None for a field the file lacks
+    (speeds before they were kept)."""
     try:
         data = json.loads(Path(path).read_text())
         values = None if field not in data else np.asarray(data[field], dtype=np.float64)
-        stored, profile = data["testset_sha256"], data["profile"]
+        stored, policy = data["testset_sha256"], data["policy_sha256"]
     except (ValueError, KeyError, TypeError) as e:
         raise DmapError(f"{path} is corrupt ({e}): delete it and re-run `python dmap.py eval`") from None
     if stored != load_testset(env_name, test_sigma)[1]:
         raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
                         "and re-run `python dmap.py eval`")
-    return values, profile
+    return values, policy
 
 
 # --- Artifacts: the layout of cached cells and the rules of "done" ----------------------------
@@ -1841,6 +1843,22 @@ class Artifacts:
                 return "done"
         return "resume" if (d / "checkpoint.pt").exists() else "new"
 
+    def retrain(self, cfg):
+        """--force: 'resume' an unfinished run of exactly cfg (a forced run that was stopped:
+        the same command resumes it); else remove the cell's weights, curve, checkpoint and eval
+        files (meta.json first: it marks the cell done) and start 'new'."""
+        d = self.dir(cfg.cell)
+        checkpoint = d / "checkpoint.pt"
+        if checkpoint.exists() and not (d / "meta.json").exists():
+            with contextlib.suppress(DmapError):   # a corrupt checkpoint is discarded below
+                if not config_diff(_torch_load(checkpoint)["config"], cfg.as_dict()):
+                    return "resume"
+        for name in ("meta.json", "policy.pt", "config.json", "curve.csv", "checkpoint.pt"):
+            (d / name).unlink(missing_ok=True)
+        for path in d.glob("eval_sigma*.json"):
+            path.unlink()
+        return "new"
+
     @contextlib.contextmanager
     def lock(self, cell, log=print):
         """One trainer per cell, across processes and drivers (flock on <cell>/.lock; a second one waits)."""
@@ -1863,27 +1881,39 @@ class Artifacts:
                         for p in created:
                             p.rmdir()
 
-    def trained(self, cell, profile=None):
-        """The directory of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are
-        trained, with `profile` when given, and intact; else None. Whether a cell must be retrained
-        for another config is status()'s question, not this one."""
+    def meta(self, cell, profile=None):
+        """meta.json of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are trained
+        and intact, and, when `profile` is given, trained with that profile's config (a flag that
+        overrode a value makes another budget, whatever the profile's name); else None. Precision
+        does not count: a bf16 cell is a result of its profile on a machine without bf16 too."""
         d = self.dir(cell.source)
         try:
             meta = check_policy_file(d)
+            stored = read_json(d / "config.json", "retrain the cell with --force") if profile else None
         except (OSError, DmapError):
             return None
-        return d if profile in (None, meta.get("profile")) else None
+        if profile is not None and (meta.get("profile") != profile or config_diff(
+                stored, TrainConfig.for_cell(cell.source, profile).as_dict(), ignore=("precision",))):
+            return None
+        return meta
+
+    def trained(self, cell, profile=None):
+        """The directory of the weights `cell` evaluates if meta() finds them; else None. Whether
+        a cell must be retrained for another config is status()'s question, not this one."""
+        return None if self.meta(cell, profile) is None else self.dir(cell.source)
 
     def results(self, cell, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None, field="returns"):
         """{seed: per-body `field` (returns, speeds, ...)} of the given seeds of cell's (env, arch,
-        sigma) that were evaluated on the first n_bodies test bodies (and trained with `profile`,
-        when given: a table never mixes budgets)."""
+        sigma) that were evaluated on the first n_bodies test bodies, from the policy now in the
+        cell (an eval of weights since retrained does not count), trained with `profile`'s config
+        when given: a table never mixes budgets."""
         found = {}
         for seed in seeds:
-            path = self.eval_path(dataclasses.replace(cell, seed=seed), test_sigma, n_bodies)
-            if path.exists():
-                values, trained_with = load_eval(path, cell.env, test_sigma, field)
-                if values is not None and len(values) == n_bodies and profile in (None, trained_with):
+            c = dataclasses.replace(cell, seed=seed)
+            path = self.eval_path(c, test_sigma, n_bodies)
+            if path.exists() and (meta := self.meta(c, profile)) is not None:
+                values, policy = load_eval(path, cell.env, test_sigma, field)
+                if values is not None and len(values) == n_bodies and policy == meta["policy_sha256"]:
                     found[seed] = values
         return found
 
@@ -2084,7 +2114,7 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
     """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
     artifacts = Artifacts(root)
     with artifacts.lock(cfg.cell, log) as d:
-        status = "new" if force else artifacts.status(cfg)
+        status = artifacts.retrain(cfg) if force else artifacts.status(cfg)
         if status == "done":
             log(f"{d}: already trained with this config, skipped (--force retrains)")
             return d
@@ -2377,8 +2407,9 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
     written, code = [], code_version()
     for test_sigma in test_sigmas:
         path = artifacts.eval_path(cell, test_sigma, n_bodies)
-        kept = load_eval(path, env_name, test_sigma, "speeds")[0] if path.exists() and not force else None
-        if kept is not None and len(kept) == n_bodies:   # files from before speeds were kept are redone
+        kept, policy = load_eval(path, env_name, test_sigma, "speeds") if path.exists() and not force else (None, None)
+        # redone: files from before speeds were kept, and those of weights since retrained
+        if kept is not None and len(kept) == n_bodies and policy == meta["policy_sha256"]:
             continue
         bodies, sha = load_testset(env_name, test_sigma)
         bodies = bodies[:n_bodies]
@@ -2720,7 +2751,7 @@ PAIR_TABLES = {  # label: (archs compared, caption)
     "tab:dmap_ablation": (("dmap", "dmap-ne"), "IID performance of DMAP and non-encoding/ablated (ne) DMAP, "
                                                "mean episode reward ± SEM."),
     "tab:simple_oracle": (("simple", "oracle"), "IID performance of Simple and Oracle, mean episode reward "
-                                                "± SEM on the 100 held-out test bodies."),
+                                                "± SEM on the held-out test bodies."),
     "tab:tcn_dmap_iid": (("tcn", "dmap"), "IID performance of TCN and DMAP, mean episode reward ± SEM."),
 }
 ALL_ARCH_ORDER = ("rma", "dmap", "dmap-ne", "tcn", "oracle", "simple")  # column order of the paper
@@ -2736,21 +2767,40 @@ FORMATS = ("md", "tex", "csv")
 
 
 def _cell(results, n_seeds, paper=None, speeds=None):
-    """The text of one table cell: mean ± SEM of the returns, the median test-body speed (m/s;
-    marked standing below STANDING_SPEED), and fewer seeds than asked, if so."""
-    text = MISSING
-    if results:
-        mean, sem = mean_sem(results)
-        speed = float(np.median(np.concatenate(list(speeds.values())))) if speeds else None
-        gait = (f", speed {MISSING}" if speed is None else   # + 0.0: no "-0.00"
-                f", {round(speed, 2) + 0.0:.2f} m/s" + (f" {STANDING_MARK}" if speed < STANDING_SPEED else ""))
-        text = (f"{mean:.0f} ± {sem:.0f}{gait}"
-                + ("" if len(results) == n_seeds else f" ({len(results)}/{n_seeds} seeds)"))
-    return text if paper is None else f"{text} (paper {paper[0]:.0f} ± {paper[1]:.0f})"
+    """One table cell as numbers: mean ± SEM of the returns over (seed, body) episodes, the median
+    test-body speed (m/s), how many of the asked seeds it holds, and the paper's (mean, SEM); the
+    numbers are None where missing. Each format writes it with cell_text()."""
+    mean, sem = mean_sem(results) if results else (None, None)
+    speed = float(np.median(np.concatenate(list(speeds.values())))) if results and speeds else None
+    return {"mean": mean, "sem": sem, "speed": speed, "seeds": len(results), "of": n_seeds, "paper": paper}
+
+
+def cell_text(c, fmt="md"):
+    """A table cell in words: "1123 ± 24, 0.25 m/s † (2/3 seeds) (paper 1316 ± 24)"; md and csv
+    plain, tex with its numbers in math mode. Missing: —; one episode: no SEM."""
+    tex = fmt == "tex"
+    missing, pm_sign, thin, dagger = ("---", r"\pm", r"\,", r"$^{\dagger}$") if tex else (MISSING, "±", " ", f" {STANDING_MARK}")
+
+    def pm(mean, sem):
+        text = f"{mean:.0f} {pm_sign} " + (f"{sem:.0f}" if math.isfinite(sem) else (r"\text{---}" if tex else MISSING))
+        return f"${text}$" if tex else text
+
+    if c["mean"] is None:
+        text = missing
+    else:
+        text = pm(c["mean"], c["sem"])
+        if c["speed"] is None:
+            text += f", speed {missing}"
+        else:   # + 0.0: no "-0.00"
+            text += f", {round(c['speed'], 2) + 0.0:.2f}{thin}m/s" + (dagger if c["speed"] < STANDING_SPEED else "")
+        if c["seeds"] != c["of"]:
+            text += f" ({c['seeds']}/{c['of']} seeds)"
+    return text if c["paper"] is None else f"{text} (paper {pm(*c['paper'])})"
 
 
 def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False):
-    """A table as {"label", "caption", "header", "rows"}; rows hold (text, bold) cells."""
+    """A table as {"label", "caption", "header", "rows"}; a row is its label, then (_cell(), bold)
+    pairs; pair tables add "tests", their paired t-tests in words."""
     seeds = list(seeds)
     paper = paper_results() if compare_paper else {}
     budget = PROFILES[profile]
@@ -2778,8 +2828,7 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
             for e in envs:
                 res = [results(e, a, sigma, sigma) for a in archs]
                 diff, p, n = paired_test(*res) if all(res) else (float("nan"), float("nan"), 0)
-                means = [mean_sem(r)[0] if r else None for r in res]
-                best = int(np.argmax(means)) if all(m is not None for m in means) else -1
+                best = int(diff > 0)   # the arm the test favours (its seeds may be fewer than a cell's)
                 row += [(cell(e, a, sigma, sigma), p < P_BOLD and i == best) for i, a in enumerate(archs)]
                 if n:
                     tests.append(f"{ENV_LABELS[e]} σ = {sigma}: {ARCH_LABELS[archs[1]]} − {ARCH_LABELS[archs[0]]} = "
@@ -2797,10 +2846,32 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
     return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
 
 
+CSV_QUANTITIES = ("mean", "SEM", "median speed (m/s)", "seeds", "paper mean", "paper SEM")
+
+
+def _csv_values(c):
+    """A cell's CSV_QUANTITIES; empty where missing."""
+    values = (c["mean"], c["sem"], c["speed"], c["seeds"], *(c["paper"] or (None, None)))
+    return ["" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
+            for v, digits in zip(values, (1, 1, 3, 0, 0, 0))]
+
+
+TEX_TEXT = {"±": r"$\pm$", "σ": r"$\sigma$", STANDING_MARK: r"$^{\dagger}$", "<": "$<$", ">": "$>$", MISSING: "---",
+            "−": "$-$", "&": r"\&", "%": r"\%", "_": r"\_", "#": r"\#"}
+
+
+def tex_text(text):
+    """Plain text (captions, headers, row labels) for LaTeX: its symbols in math mode, `x` as
+    \\texttt{x}, TeX's special characters escaped."""
+    text = "".join(TEX_TEXT.get(ch, ch) for ch in text)
+    return re.sub(r"`([^`]*)`", r"\\texttt{\1}", text)
+
+
 def render_table(table, fmt):
     header, rows = table["header"], table["rows"]
     if fmt == "md":
-        def md(text, bold):
+        def md(c, bold):
+            text = c if isinstance(c, str) else cell_text(c)
             return f"**{text}**" if bold else text
         lines = [f"**{table['label']}**: {table['caption']}", "",
                  "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -2809,15 +2880,13 @@ def render_table(table, fmt):
             lines += ["", PAIRED_TEST_LINE] + [f"- {t}" for t in table["tests"]]
         return "\n".join(lines) + "\n"
     if fmt == "tex":
-        def tex(text, bold):
-            text = (text.replace("±", r"\pm").replace("σ", r"\sigma").replace(MISSING, "--")
-                    .replace(" m/s", r"\,\mathrm{m/s}").replace(f" {STANDING_MARK}", r"^{\dagger}"))
-            return f"$\\mathbf{{{text}}}$" if bold else f"${text}$"
-        caption = table["caption"].replace("σ", r"$\sigma$")
-        lines = [r"\begin{table}[ht!]", f"  \\caption{{{caption}}}",
+        def tex(c, bold):
+            text = tex_text(c) if isinstance(c, str) else cell_text(c, "tex")
+            return f"{{\\boldmath\\bfseries {text}}}" if bold else text
+        lines = [r"\begin{table}[ht!]", f"  \\caption{{{tex_text(table['caption'])}}}",
                  f"  \\label{{{table['label']}}}", r"  \centering",
                  f"  \\begin{{tabular}}{{l{'r' * (len(header) - 1)}}}", r"  \toprule",
-                 "  " + " & ".join(h.replace("σ", r"$\sigma$") for h in header) + r" \\", r"  \midrule"]
+                 "  " + " & ".join(map(tex_text, header)) + r" \\", r"  \midrule"]
         lines += ["  " + " & ".join(tex(*c) for c in row) + r" \\" for row in rows]
         lines += [r"  \bottomrule", r"  \end{tabular}"]
         lines += [f"  % {t}" for t in ([PAIRED_TEST_LINE] + table["tests"] if table.get("tests") else [])]
@@ -2827,10 +2896,11 @@ def render_table(table, fmt):
         import csv
         import io
         buf = io.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(header + ["bold"])
-        for row in rows:
-            writer.writerow([c[0] for c in row] + [";".join(h for h, c in zip(header, row) if c[1])])
+        writer = csv.writer(buf)   # one number per column: mean, SEM, median speed, seeds, the paper's
+        writer.writerow(header[:1] + [f"{h} {q}" for h in header[1:] for q in CSV_QUANTITIES] + ["bold"])
+        for (label, _), *cells in rows:
+            writer.writerow([label] + [v for c, _ in cells for v in _csv_values(c)]
+                            + [";".join(h for h, (_, bold) in zip(header[1:], cells) if bold)])
         for t in table.get("tests", []):          # one line per comparison, below the table
             writer.writerow([PAIRED_TEST_LINE, t])
         return buf.getvalue()

@@ -1,6 +1,9 @@
 """Tests of dmap.py, grouped in the order of its sections (smoke budgets only)."""
 import copy
+import csv as csv_module
 import dataclasses
+import hashlib
+import io
 import json
 import multiprocessing as mp
 import os
@@ -839,6 +842,18 @@ def test_finished_cell_is_skipped_and_a_changed_config_refused(tmp_path):
     assert json.loads((d / "config.json").read_text())["utd"] == 0.5
 
 
+def test_force_clears_a_finished_cell_and_resumes_its_own_stopped_run(tmp_path):
+    cfg, artifacts = smoke_cfg(), dmap.Artifacts(tmp_path)
+    d = artifacts.dir(cfg.cell)
+    d.mkdir(parents=True)
+    for name in ("meta.json", "policy.pt", "config.json", "curve.csv", "eval_sigma0.1.json", "eval_sigma0.3_bodies3.json"):
+        (d / name).write_text("{}")
+    assert artifacts.retrain(cfg) == "new" and sorted(p.name for p in d.iterdir()) == []   # old results and all
+    torch.save({"config": cfg.as_dict()}, d / "checkpoint.pt")    # a forced run, stopped: the same command resumes
+    assert artifacts.retrain(cfg) == "resume" and (d / "checkpoint.pt").exists()
+    assert artifacts.retrain(smoke_cfg(utd=0.5)) == "new" and not (d / "checkpoint.pt").exists()   # another config
+
+
 def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
     d = dmap.train(smoke_cfg(critic_loss="mse"), tmp_path, progress=False, log=lambda *_: None)
     with pytest.raises(dmap.DmapError, match=r"critic_loss: stored 'mse' != asked 'huber'"):
@@ -1035,18 +1050,40 @@ def test_dmap_ne_uses_the_dmap_weights_and_differs(trained_cells):
     assert files["dmap-ne"]["evaluated_at"] == dmap.code_version()   # the code that evaluated it
 
 
+def _stand_in_cell(root, cell, profile="smoke", **overrides):
+    """The files of a trained cell (config.json, policy.pt, meta.json) around made-up weights: what
+    the tables check before they read its eval files. Returns the policy's checksum."""
+    d = dmap.Artifacts(root).dir(cell)
+    d.mkdir(parents=True, exist_ok=True)
+    policy = f"stand-in weights of {cell.label} {overrides}".encode()
+    (d / "policy.pt").write_bytes(policy)
+    cfg = dmap.TrainConfig.for_cell(cell, profile, **overrides).as_dict()
+    (d / "config.json").write_text(json.dumps(cfg))
+    sha = hashlib.sha256(policy).hexdigest()
+    (d / "meta.json").write_text(json.dumps({"profile": profile, "policy_sha256": sha}))
+    return sha
+
+
+def _write_eval(root, cell, test_sigma, profile="smoke", **fields):
+    """An eval file of `cell` on test_sigma, of its stand-in policy."""
+    sha = _stand_in_cell(root, cell, profile)
+    dmap.write_atomic(dmap.Artifacts(root).eval_path(cell, test_sigma), json.dumps(
+        {**fields, "testset_sha256": dmap.load_testset(cell.env, test_sigma)[1], "profile": profile,
+         "policy_sha256": sha}))
+
+
 def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
-    """Eval files where each body has its own difficulty, shared by every arch and seed."""
+    """Eval files where each body has its own difficulty, shared by every arch and seed (and, to
+    keep it short, by every test sigma)."""
     rng = np.random.default_rng(0)
     body = rng.normal(1000, 200, n)
-    checksum = dmap.load_testset("hopper", 0.3)[1]
     for arch, shift in arch_shifts.items():
         for seed in seeds:
             returns = np.round(body + shift + rng.normal(0, 20, n), 1)
             speeds = np.round(np.full(n, 0.02) if arch == "tcn" else rng.uniform(0.3, 0.6, n), 3)
-            dmap.write_atomic(dmap.Artifacts(root).eval_path(dmap.Cell("hopper", arch, 0.3, seed), 0.3), json.dumps(
-                {"returns": returns.tolist(), "speeds": speeds.tolist(), "testset_sha256": checksum,
-                 "profile": "smoke"}))
+            for test_sigma in dmap.SIGMAS_TEST:   # every test sigma: the cells count as evaluated
+                _write_eval(root, dmap.Cell("hopper", arch, 0.3, seed), test_sigma, returns=returns.tolist(),
+                            speeds=speeds.tolist())
 
 
 EXPECTED_TCN_DMAP = """**tab:tcn_dmap_iid**: IID performance of TCN and DMAP, mean episode reward ± SEM. Profile `smoke` \
@@ -1068,14 +1105,48 @@ def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
     table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
     assert dmap.render_table(table, "md") == EXPECTED_TCN_DMAP
     tex, csv = dmap.render_table(table, "tex"), dmap.render_table(table, "csv")
-    assert r"$1014 \pm 14, 0.02\,\mathrm{m/s}^{\dagger}$" in tex and "  % Hopper σ = 0.3: DMAP − TCN = +14" in tex
-    assert csv.splitlines()[-1].endswith('"Hopper σ = 0.3: DMAP − TCN = +14 per body, p = 1.3e-09 (2 seed(s) paired)"')
+    assert r"$\sigma$ = 0.3 & $1014 \pm 14$, 0.02\,m/s$^{\dagger}$ & {\boldmath\bfseries $1028 \pm 14$, 0.45\,m/s} \\" in tex
+    assert r"\texttt{smoke}" in tex and r"p $<$ 0.001" in tex and "  % Hopper σ = 0.3: DMAP − TCN = +14" in tex
+    header, row, tests = list(csv_module.reader(io.StringIO(csv)))
+    assert header[:3] == ["σ", "Hopper TCN mean", "Hopper TCN SEM"] and len(row) == len(header)
+    values = dict(zip(header, row))
+    assert (values["Hopper TCN median speed (m/s)"], values["Hopper DMAP seeds"], values["bold"]) == ("0.020", "2", "Hopper DMAP")
+    assert float(values["Hopper DMAP mean"]) == pytest.approx(1028, abs=1)
+    assert tests[1] == "Hopper σ = 0.3: DMAP − TCN = +14 per body, p = 1.3e-09 (2 seed(s) paired)"
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 2.0})   # a small gap: p > 0.001, no bold
     table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
     res = [dmap.Artifacts(tmp_path).results(dmap.Cell("hopper", a, 0.3, 0), [0, 1], 0.3) for a in ("tcn", "dmap")]
     assert dmap.paired_test(*res)[1] > 1e-3 and not any(bold for _, bold in table["rows"][0])
     compared = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
-    assert "(paper 1368 ± 20)" in compared["rows"][0][1][0]   # the paper's Hopper TCN at sigma 0.3
+    assert "(paper 1368 ± 20)" in dmap.cell_text(compared["rows"][0][1][0])   # the paper's Hopper TCN at sigma 0.3
+
+
+def test_only_evals_of_the_policy_now_in_a_cell_and_of_the_profiles_config_count(tmp_path):
+    cell, artifacts = dmap.Cell("hopper", "simple", 0.3, 0), dmap.Artifacts(tmp_path)
+    _write_eval(tmp_path, cell, 0.3, returns=[900.0] * 100)
+    assert artifacts.results(cell, [0], 0.3, profile="smoke")
+    _stand_in_cell(tmp_path, cell, "smoke", env_steps=1200)   # retrained with an override: its eval is stale
+    assert not artifacts.results(cell, [0], 0.3) and artifacts.trained(cell) is not None
+    _write_eval(tmp_path, cell, 0.3, returns=[900.0] * 100)
+    d = artifacts.dir(cell)
+    (d / "config.json").write_text(json.dumps(dmap.TrainConfig.for_cell(cell, "smoke", env_steps=1200).as_dict()))
+    assert artifacts.results(cell, [0], 0.3) and not artifacts.results(cell, [0], 0.3, profile="smoke")
+    assert artifacts.trained(cell, "smoke") is None   # another budget under the same profile name
+    (d / "config.json").write_text(json.dumps(dmap.TrainConfig.for_cell(cell, "smoke").as_dict() | {"precision": "bf16"}))
+    assert artifacts.trained(cell, "smoke") is not None   # precision is no budget
+
+
+def test_bold_goes_to_the_arm_the_paired_test_favours(tmp_path):
+    """Simple has seeds 0 and 1 (its mean the higher), Oracle seed 0 only, better than Simple's seed 0."""
+    body = np.random.default_rng(0).normal(1000, 200, 100)
+    for arch, seed, shift in (("simple", 0, 0.0), ("simple", 1, 200.0), ("oracle", 0, 50.0)):
+        _write_eval(tmp_path, dmap.Cell("hopper", arch, 0.3, seed), 0.3, returns=(body + shift).tolist())
+    table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    (_, (simple, simple_bold), (oracle, oracle_bold)), = table["rows"]
+    assert simple["mean"] > oracle["mean"] and oracle_bold and not simple_bold
+    assert table["tests"] == ["Hopper σ = 0.3: Oracle − Simple = +50 per body, p = 0 (1 seed(s) paired)"]
+    one = dmap._cell({0: np.array([900.0])}, 1)
+    assert dmap.cell_text(one) == "900 ± —, speed —" and dmap.cell_text(one, "tex") == r"$900 \pm \text{---}$, speed ---"
 
 
 def test_paper_values_are_typed_in_for_every_cell():
@@ -1352,19 +1423,16 @@ def test_table_cells_from_result_files(tmp_path):
     """mean +- SEM over (seed, body) episodes and the paired t-test agree with scipy."""
     from scipy import stats
     rng = np.random.default_rng(0)
-    checksum = dmap.load_testset("hopper", 0.3)[1]
     data = {}
     for arch, shift in (("simple", 0.0), ("oracle", 80.0)):
         for seed in (0, 1):
             returns = rng.normal(1000 + shift, 50, 100)
             data[arch, seed] = returns
-            dmap.write_atomic(dmap.Artifacts(tmp_path).eval_path(dmap.Cell("hopper", arch, 0.3, seed), 0.3),
-                              json.dumps({"returns": returns.tolist(), "lengths": [1000] * 100,
-                                          "testset_sha256": checksum, "profile": "smoke"}))
+            _write_eval(tmp_path, dmap.Cell("hopper", arch, 0.3, seed), 0.3, returns=returns.tolist(), lengths=[1000] * 100)
     table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
     all_simple = np.concatenate([data["simple", 0], data["simple", 1]])
     simple_cell, oracle_cell = table["rows"][0][1], table["rows"][0][2]
-    assert simple_cell == (f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}, speed —", False)
+    assert not simple_cell[1] and dmap.cell_text(simple_cell[0]) == f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}, speed —"
     p = stats.ttest_rel((data["simple", 0] + data["simple", 1]) / 2,
                         (data["oracle", 0] + data["oracle", 1]) / 2).pvalue
     diff, p_ours, n = dmap.paired_test({0: data["simple", 0], 1: data["simple", 1]},
@@ -1374,7 +1442,7 @@ def test_table_cells_from_result_files(tmp_path):
     assert f"Hopper σ = 0.3: Oracle − Simple = {diff:+.0f} per body, p = {p:.2g} (2 seed(s) paired)" in table["tests"]
     assert p < 1e-3 and oracle_cell[1] is True
     partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
-    assert "(2/3 seeds)" in partial["rows"][0][1][0]
+    assert "(2/3 seeds)" in dmap.cell_text(partial["rows"][0][1][0])
 
 
 # --- Figures ------------------------------------------------------------------------------------
