@@ -1866,12 +1866,21 @@ class Artifacts:
         d = self.dir(cell)
         created = [p for p in (d, *d.parents) if not p.exists()]   # what a refused run must not leave behind
         d.mkdir(parents=True, exist_ok=True)
-        with open(d / ".lock", "w") as f:
+        while True:
+            f = open(d / ".lock", "w")
             try:
                 fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
                 log(f"{d}: another process is training this cell, waiting for it")
                 fcntl.flock(f, fcntl.LOCK_EX)
+            # the holder we waited for may have removed the file (a refused run leaves no trace):
+            # a lock on that unlinked file excludes nobody, so take the one now at the path
+            with contextlib.suppress(FileNotFoundError):
+                if os.stat(d / ".lock").st_ino == os.fstat(f.fileno()).st_ino:
+                    break
+            f.close()
+            d.mkdir(parents=True, exist_ok=True)
+        with f:
             try:
                 yield d
             finally:   # refused before it began: no trace, removed while the lock is still held
@@ -2037,6 +2046,7 @@ class RunState:
     # RMA phase 2
     round: int = 0
     returns: list = dataclasses.field(default_factory=list)   # the student's returns in this round
+    oracle_sha256: str = None   # the teacher's policy.pt: a resume must regress onto the same z(p)
 
     @classmethod
     def from_dict(cls, saved):
@@ -2231,6 +2241,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
         train(oracle_cfg, root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
+    oracle_sha = json.loads((oracle_dir / "meta.json").read_text())["policy_sha256"]
     actor = RMAActor(*env_dims(cfg.env), precision=cfg.precision)
     actor.oracle.load_state_dict(oracle.state_dict())
     actor.to(device)
@@ -2241,6 +2252,10 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     with Resumable(d, cfg, status, learner | {"data": data}, log, resumed=lambda s: (
             f"RMA phase 2 at round {s.round + 1} ({len(s.returns)} episodes in)")) as run:
         s = run.state
+        if s.oracle_sha256 not in (None, oracle_sha):
+            raise DmapError(f"{oracle_dir} was retrained after this RMA run began (another policy.pt): "
+                            "its checkpoint regresses onto the old Oracle's z(p); pass --force to start phase 2 again")
+        s.oracle_sha256 = oracle_sha
         rollout = Rollout(cfg.env, cfg.sigma, cfg.num_envs, _env_seed(cfg.seed, s.step),
                           max_episode_steps=cfg.rma_max_steps)
         try:
@@ -2265,8 +2280,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
                 run.checkpoint()
         finally:
             rollout.close()
-        run.finish(actor.cpu(), device, threads, oracle_policy_sha256=json.loads(
-            (oracle_dir / "meta.json").read_text())["policy_sha256"])
+        run.finish(actor.cpu(), device, threads, oracle_policy_sha256=oracle_sha)
     return d
 
 

@@ -818,8 +818,17 @@ def test_rma_phase2_checkpoints_on_sigterm_and_a_rerun_resumes(tmp_path):
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 143, err
-    run = torch.load(d / "checkpoint.pt", weights_only=True)["run"]
+    saved = (d / "checkpoint.pt").read_bytes()
+    checkpoint = torch.load(d / "checkpoint.pt", weights_only=True)
+    run = checkpoint["run"]
     assert 1 <= run["round"] < 8 and not (d / "meta.json").exists()
+    oracle = json.loads((tmp_path / "hopper" / "oracle" / "sigma0.1" / "seed0" / "meta.json").read_text())
+    assert run["oracle_sha256"] == oracle["policy_sha256"]
+    checkpoint["run"]["oracle_sha256"] = "0" * 64    # as if the Oracle had been retrained since
+    torch.save(checkpoint, d / "checkpoint.pt")
+    with pytest.raises(dmap.DmapError, match="retrained after this RMA run began"):
+        dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+    (d / "checkpoint.pt").write_bytes(saved)
     lines = []
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert f"resuming RMA phase 2 at round {run['round'] + 1}" in lines[0]
@@ -1311,6 +1320,29 @@ def test_ctrl_c_stops_a_ray_grid_and_its_running_cell_checkpoints(tmp_path):
     assert int(stopped[1]) == len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/checkpoint.pt")))
     time.sleep(0.5)
     assert _process_group(p.pid) == []
+
+
+def test_a_waiter_whose_lock_file_was_removed_takes_the_lock_anew(tmp_path):
+    """A run refused before it began removes its .lock; one that waited on it must not hold a lock
+    on the removed file (a third run would then train the cell beside it)."""
+    import fcntl
+    import threading
+    cell, artifacts = dmap.Cell("hopper", "simple", 0.3, 0), dmap.Artifacts(tmp_path)
+    holding, release = threading.Event(), threading.Event()
+
+    def waiter():
+        with artifacts.lock(cell, log=lambda *_: None):
+            holding.set()
+            release.wait(30)
+    with artifacts.lock(cell, log=lambda *_: None):   # created the directories: removes them on the way out
+        thread = threading.Thread(target=waiter)
+        thread.start()
+        time.sleep(0.3)
+    assert holding.wait(30)
+    with open(artifacts.dir(cell) / ".lock", "w") as third, pytest.raises(BlockingIOError):
+        fcntl.flock(third, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    release.set()
+    thread.join()
 
 
 def test_two_drivers_on_one_artifacts_directory(tmp_path):
