@@ -1716,16 +1716,25 @@ def config_diff(stored, wanted, ignore=()):
     return sorted(k for k in keys if stored.get(k) != wanted.get(k))
 
 
+# The code this process runs is the dmap.py it imported, which may no longer be the one on disk
+# (a commit or pull during a days-long grid): identify what was loaded.
+_LOADED = Path(__file__).read_bytes()
+LOADED_SHA256 = hashlib.sha256(_LOADED).hexdigest()
+LOADED_GIT_BLOB = hashlib.sha1(b"blob %d\0" % len(_LOADED) + _LOADED).hexdigest()   # git's id of these bytes
+
+
 def code_version():
-    """The git commit of dmap.py, and whether dmap.py differs from it, when a run (re)starts."""
+    """The git commit checked out when a run (re)starts, whether the dmap.py this process loaded
+    differs from that commit's, and the loaded file's sha256."""
+    def git(*args):
+        out = subprocess.run(["git", "-C", str(ROOT), *args], capture_output=True, text=True, timeout=10)
+        return out.stdout.strip() or None if out.returncode == 0 else None
     try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip() or None
-        dirty = bool(subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--", "dmap.py"],
-                                    capture_output=True, text=True, timeout=10).stdout.strip())
+        commit, blob = git("rev-parse", "HEAD"), git("rev-parse", "HEAD:./dmap.py")
     except (OSError, subprocess.SubprocessError):
-        commit, dirty = None, None
-    return {"git_commit": commit, "dmap_py_modified": dirty}
+        commit, blob = None, None
+    return {"git_commit": commit, "dmap_py_modified": None if blob is None else blob != LOADED_GIT_BLOB,
+            "dmap_py_sha256": LOADED_SHA256}
 
 
 def run_meta(cfg, code, extra):
@@ -1733,8 +1742,8 @@ def run_meta(cfg, code, extra):
     of each segment of the run, with its env step; a resumed run lists the later ones."""
     import platform
     first, *resumes = code
-    return {"profile": cfg.profile, "git_commit": first["git_commit"],
-            "dmap_py_modified": first["dmap_py_modified"], **({"resumes": resumes} if resumes else {}),
+    return {"profile": cfg.profile, "git_commit": first["git_commit"], "dmap_py_modified": first["dmap_py_modified"],
+            "dmap_py_sha256": first.get("dmap_py_sha256"), **({"resumes": resumes} if resumes else {}),
             "host": platform.node(), "cpu": platform.processor() or platform.machine(),
             "versions": {"python": platform.python_version(), "torch": torch.__version__,
                          "numpy": np.__version__, "gymnasium": gym.__version__,

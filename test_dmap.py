@@ -771,6 +771,18 @@ def _process_group(pgid):
     return found
 
 
+def test_the_code_version_is_that_of_the_dmap_py_this_process_loaded(monkeypatch):
+    version = dmap.code_version()
+    assert version["dmap_py_sha256"] == hashlib.sha256(Path(dmap.__file__).read_bytes()).hexdigest()
+    if version["git_commit"] is None:
+        pytest.skip("not a git checkout")
+    edited = subprocess.run(["git", "-C", str(dmap.ROOT), "status", "--porcelain", "--", "dmap.py"],
+                            capture_output=True, text=True).stdout.strip() != ""
+    assert version["dmap_py_modified"] == edited
+    monkeypatch.setattr(dmap, "LOADED_GIT_BLOB", "0" * 40)   # code that a commit since then replaced on disk
+    assert dmap.code_version()["dmap_py_modified"] is True
+
+
 def test_env_workers_die_with_a_killed_trainer_and_print_nothing(tmp_path):
     args = [sys.executable, dmap.__file__, "train", "--env", "hopper", "--arch", "simple", "--profile", "smoke",
             "--env-steps", "4000", "--artifacts", str(tmp_path)]
