@@ -1889,6 +1889,8 @@ class Artifacts:
                     break
             f.close()
             d.mkdir(parents=True, exist_ok=True)
+        for leftover in d.glob(".checkpoint.pt.*.tmp"):   # from a trainer killed mid-write (SIGKILL): ~300 MB
+            leftover.unlink(missing_ok=True)              # (only trainers, holding this lock, write them)
         with f:
             try:
                 yield d

@@ -1355,6 +1355,11 @@ def test_a_waiter_whose_lock_file_was_removed_takes_the_lock_anew(tmp_path):
         fcntl.flock(third, fcntl.LOCK_EX | fcntl.LOCK_NB)
     release.set()
     thread.join()
+    d = artifacts.dir(cell)   # a trainer killed while writing its checkpoint left its temp file
+    (d / ".checkpoint.pt.x1.tmp").write_bytes(b"half")
+    (d / ".eval_sigma0.3.json.x2.tmp").write_text("{")   # an eval's, maybe still being written
+    with artifacts.lock(cell, log=lambda *_: None):
+        assert sorted(p.name for p in d.iterdir()) == [".eval_sigma0.3.json.x2.tmp", ".lock"]
 
 
 def test_two_drivers_on_one_artifacts_directory(tmp_path):
