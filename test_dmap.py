@@ -1210,7 +1210,8 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     _fixture_results(tmp_path, {"simple": 0.0}, seeds=(0,))
     path = dmap.Artifacts(tmp_path).eval_path(dmap.Cell("hopper", "simple", 0.3, 0), 0.3)
     path.write_text(path.read_text().replace('"testset_sha256": "', '"testset_sha256": "0'))
-    out = run_cli("reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0", "--artifacts", str(tmp_path))
+    out = run_cli("reproduce", "--profile", "smoke", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0",
+                  "--artifacts", str(tmp_path))
     assert out.returncode != 0 and "checksum mismatch" in out.stderr and "Traceback" not in out.stderr
 
 
