@@ -172,10 +172,11 @@ def read_json(path, fix):
         raise DmapError(f"{path} is corrupt ({e}): {fix}") from None
 
 
-def _torch_load(path):
-    """torch.load of our own files; a truncated or foreign file is one clear error."""
+def _torch_load(path, data=None):
+    """torch.load of our own files (or of `data`, the bytes read from `path`); a truncated or
+    foreign file is one clear error."""
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        return torch.load(path if data is None else io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001  (zip, pickle and OS errors all mean the same here)
         raise DmapError(f"{path} is corrupt or truncated ({type(e).__name__}): delete it and rerun "
                         "(a checkpoint restarts its cell from scratch)") from None
@@ -1764,16 +1765,18 @@ def finish_cell(d, cfg, actor, run, device, threads, **extra):
 
 def check_policy_file(d):
     """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps);
-    returns meta.json."""
+    returns meta.json and the bytes checked (load those, not the file again: a retrain may
+    replace it in between)."""
     meta = read_json(d / "meta.json", "retrain the cell with --force")
     try:
-        ok = hashlib.sha256((d / "policy.pt").read_bytes()).hexdigest() == meta["policy_sha256"]
+        data = (d / "policy.pt").read_bytes()
+        ok = hashlib.sha256(data).hexdigest() == meta["policy_sha256"]
     except (OSError, KeyError, TypeError):
         ok = False
     if not ok:
         raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
-    return meta
+    return meta, data
 
 
 def load_policy(d):
@@ -1782,8 +1785,8 @@ def load_policy(d):
     for name in ("policy.pt", "meta.json"):
         if not (d / name).exists():
             raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
-    check_policy_file(d)
-    state = _torch_load(d / "policy.pt")
+    _, data = check_policy_file(d)
+    state = _torch_load(d / "policy.pt", data)
     cfg = state["config"]
     actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
     actor.load_state_dict(state["actor"])
@@ -1908,7 +1911,7 @@ class Artifacts:
         does not count: a bf16 cell is a result of its profile on a machine without bf16 too."""
         d = self.dir(cell.source)
         try:
-            meta = check_policy_file(d)
+            meta, _ = check_policy_file(d)
             stored = read_json(d / "config.json", "retrain the cell with --force") if profile else None
         except (OSError, DmapError):
             return None
@@ -2042,6 +2045,9 @@ class RNG:
             torch.cuda.set_rng_state_all(state["cuda"])
 
 
+SUMS_ZERO = {"n": 0, "critic": 0.0, "actor": 0.0}   # updates since the last curve row, their summed losses
+
+
 @dataclasses.dataclass
 class RunState:
     """What a training run has done; saved in its checkpoint, so a resume carries on from it."""
@@ -2054,6 +2060,7 @@ class RunState:
     credit: float = 0.0      # updates owed (utd x env steps), paid in whole updates
     episodes: int = 0
     recent: list = dataclasses.field(default_factory=list)    # (return, speed) of the last 10 episodes
+    losses: dict = dataclasses.field(default_factory=lambda: dict(SUMS_ZERO))   # since the last curve row
     # RMA phase 2
     round: int = 0
     returns: list = dataclasses.field(default_factory=list)   # the student's returns in this round
@@ -2144,8 +2151,9 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
         return train_sac(cfg, d, status, device, threads, progress, log)
 
 
-def sac_updates(sac, replay, n, batch_size, history, state, losses):
-    """n SAC updates on replay samples (PER priorities refreshed), their losses added to `losses`.
+def sac_updates(sac, replay, n, batch_size, history, state):
+    """n SAC updates on replay samples (PER priorities refreshed), their losses added to
+    state.losses (checkpointed with it: a resumed curve row averages all of its updates).
     A non-finite loss stops the run; its last checkpoint is kept."""
     for _ in range(n):
         slots, batch, weights = replay.sample(batch_size, history)
@@ -2156,12 +2164,14 @@ def sac_updates(sac, replay, n, batch_size, history, state, losses):
         if not math.isfinite(critic + actor):
             raise DmapError(f"the SAC loss became {critic + actor} at env step {state.step} (update {state.updates}): "
                             "stopped; the last good checkpoint is kept")
+        losses = state.losses
         losses.update(n=losses["n"] + 1, critic=losses["critic"] + critic, actor=losses["actor"] + actor)
         state.updates += 1
 
 
-def curve_row(state, sac, losses):
+def curve_row(state, sac):
     """One curve.csv row: the means of the last 10 episodes and of the losses since the last row."""
+    losses = state.losses
     recent = np.array(state.recent[-10:], float).reshape(-1, 2)   # (return, speed)
     mean = recent.mean(0) if len(recent) else (float("nan"),) * 2
     n = losses["n"] or float("nan")
@@ -2196,7 +2206,6 @@ def train_sac(cfg, d, status, device, threads, progress, log):
             f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s); "
             f"precision {cfg.precision} ({precision_reason(cfg.arch, cfg.precision, device)})")
         rollout = Rollout(cfg.env, cfg.sigma, n_envs, _env_seed(cfg.seed, s.step), time_limit=cfg.time_limit)
-        losses = {"n": 0, "critic": 0.0, "actor": 0.0}
         try:
             with _progress(progress, cfg.env_steps, label) as bar:
                 if bar is not None:
@@ -2213,7 +2222,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                     n = int(s.credit)
                     s.credit -= n
                     finished = rollout.step(action, replay, work=lambda: sac_updates(
-                        sac, replay, n, cfg.batch_size, history, s, losses))
+                        sac, replay, n, cfg.batch_size, history, s))
                     s.step += n_envs
                     s.episodes += len(finished)
                     s.recent = (s.recent + finished)[-10:]
@@ -2222,8 +2231,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                     status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
                         *s.recent[-1]) if s.recent else "no episode finished yet")
                     if crossed(s.step, cfg.log_every, n_envs) or s.step >= cfg.env_steps:
-                        s.curve.append(curve_row(s, sac, losses))
-                        losses = {"n": 0, "critic": 0.0, "actor": 0.0}
+                        s.curve.append(curve_row(s, sac))
+                        s.losses = dict(SUMS_ZERO)
                         if progress and bar is None:
                             log(f"{label}: step {s.step}/{cfg.env_steps}, {s.updates} updates, {status}")
                     if bar is not None:
@@ -2540,22 +2549,25 @@ EST_SHARED_CORES = 1.7
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
 
-def estimate_cpu_s(cell, profile, n_bodies=TESTSET_SIZE):
-    """Rough CPU seconds to train and evaluate one cell from scratch (dependencies included)."""
-    env_name, arch = cell.env, cell.arch
-    budget = PROFILES[profile]
-    eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
-    if arch == "dmap-ne":
-        return eval_s
-    base = "oracle" if arch == "rma" else arch
-    update_s = EST_UPDATE_S[env_name][base]
-    if default_precision(base) == "bf16":
-        update_s /= EST_BF16_SPEEDUP.get(base, 1.0)
-    sac = budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s * EST_SHARED_CORES) + eval_s
-    if arch == "rma":
+def _train_cpu_s(cell, profile):
+    """Rough CPU seconds to train one trainable cell (rma: phase 2 only; its Oracle is a cell)."""
+    budget, env_name = PROFILES[profile], cell.env
+    if cell.arch == "rma":
         rma = RMA_PROFILES[profile]
-        sac += rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
-    return sac
+        return rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
+    update_s = EST_UPDATE_S[env_name][cell.arch]
+    if default_precision(cell.arch) == "bf16":
+        update_s /= EST_BF16_SPEEDUP.get(cell.arch, 1.0)
+    return budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s * EST_SHARED_CORES)
+
+
+def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False):
+    """Rough CPU seconds to fill `cells`: evaluate each, and train the weights each one reads
+    (dmap-ne: its dmap cell) and needs (rma: its Oracle), each such cell once and only where
+    `trained(cell)` says it is not trained yet."""
+    eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
+    to_train = {c.source for c in cells} | {c.needs for c in cells if c.needs is not None}
+    return len(cells) * eval_s + sum(_train_cpu_s(c, profile) for c in to_train if not trained(c))
 
 
 def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: None):
@@ -2594,10 +2606,11 @@ def _outcome(fn, *args):
         return f"BrokenProcessPool: its worker process died ({e})"
 
 
-def _local_map(tasks, jobs, stop):
+def _local_map(tasks, jobs, stop, no_fork_while=contextlib.nullcontext()):
     """(task, None | error text | Interrupted) as cells finish, in `jobs` forked processes (in this
-    one when jobs = 1). Once stop["signal"] is set no queued cell starts; stop["workers"] lists
-    the pool's processes, for the driver to pass a signal on."""
+    one when jobs = 1), forked only while holding `no_fork_while` (a lock of another thread).
+    Once stop["signal"] is set no queued cell starts; stop["workers"] lists the pool's
+    processes, for the driver to pass a signal on."""
     if jobs == 1 or len(tasks) <= 1:
         for t in tasks:
             if stop["signal"] is None:
@@ -2612,7 +2625,8 @@ def _local_map(tasks, jobs, stop):
                 # and those would miss a signal that came before they began
                 while queued and len(running) < jobs and stop["signal"] is None:
                     task = queued.pop(0)
-                    running[pool.submit(_fill_cell_task, task)] = task
+                    with no_fork_while:   # the pool forks its workers in submit
+                        running[pool.submit(_fill_cell_task, task)] = task
                 stop["workers"] = [p.pid for p in pool._processes.values()]
                 if not running:
                     return
@@ -2698,26 +2712,32 @@ def training_progress(d, cfg):
 @contextlib.contextmanager
 def _heartbeat(root, cells, profile, log, every):
     """Every `every` s, one line per cell whose curve grew since the last line: a grid's cells
-    train for hours without a word otherwise. A thread in the driver that only reads files."""
+    train for hours without a word otherwise. A thread in the driver that only reads files. It
+    yields the lock it holds while it reads and prints, for the driver to hold while it forks: a
+    child forked while this thread holds stdout's lock would hang on its first print."""
     import threading
-    done = threading.Event()
+    done, busy = threading.Event(), threading.Lock()
     # what filling the cells trains: dmap-ne's DMAP cell, RMA's Oracle cell too, each once
     trained = list(dict.fromkeys(t for c in cells for t in (c.needs, c.source) if t is not None))
+
+    def beat_once(since):
+        for c in trained:
+            d = Artifacts(root).dir(c)
+            with contextlib.suppress(OSError):
+                if (d / "curve.csv").stat().st_mtime >= since and (
+                        p := training_progress(d, TrainConfig.for_cell(c, profile))):
+                    log(f"  {c.label}: {p}")
 
     def beat():
         since = time.time()
         while not done.wait(every):
-            for c in trained:
-                d = Artifacts(root).dir(c)
-                with contextlib.suppress(OSError):
-                    if (d / "curve.csv").stat().st_mtime >= since and (
-                            p := training_progress(d, TrainConfig.for_cell(c, profile))):
-                        log(f"  {c.label}: {p}")
+            with busy:
+                beat_once(since)
             since = time.time()
     thread = threading.Thread(target=beat, name="grid-heartbeat", daemon=True)
     thread.start()
     try:
-        yield
+        yield busy
     finally:
         done.set()
         thread.join()
@@ -2732,13 +2752,15 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
     check_positive("jobs", jobs)
     cells = [c if isinstance(c, Cell) else Cell(*c) for c in cells]
     waves = [sorted((c for c in cells if (c.needs is not None or c.source != c) == second),
-                    key=lambda c: -estimate_cpu_s(c, profile))
+                    key=lambda c: -estimate_cpu_s([c], profile))
              for second in (False, True)]   # longest first: the last cells to finish are short
     failed, done, total, stopped = {}, 0, len(cells), []
-    with _stop_signals() as stop, _progress(True, total, "cells") as bar, _heartbeat(root, cells, profile, log, PROGRESS_EVERY_S):
+    with _stop_signals() as stop, _progress(True, total, "cells") as bar, \
+            _heartbeat(root, cells, profile, log, PROGRESS_EVERY_S) as no_fork_while:
         for wave in waves:
             tasks = [(root, c, profile, n_bodies, train_missing) for c in wave]
-            outcomes = _ray_map(tasks, cpus_per_cell, stop) if executor == "ray" else _local_map(tasks, jobs, stop)
+            outcomes = _ray_map(tasks, cpus_per_cell, stop) if executor == "ray" else \
+                _local_map(tasks, jobs, stop, no_fork_while)
             for task, error in outcomes:
                 if isinstance(error, Interrupted):
                     stop["signal"] = stop["signal"] or error.signum
@@ -2956,7 +2978,8 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     before = {c: Artifacts(root).state(c, profile, n_bodies) for c in cells}
     counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing")}
     missing = [c for c in cells if before[c] == "missing"]
-    cpu_h = sum(estimate_cpu_s(c, profile, n_bodies) for c in missing) / 3600
+    cpu_h = estimate_cpu_s(missing, profile, n_bodies,
+                           trained=lambda c: Artifacts(root).trained(c, profile) is not None) / 3600
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
         f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)")

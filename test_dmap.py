@@ -2,6 +2,7 @@
 import copy
 import csv as csv_module
 import dataclasses
+import functools
 import hashlib
 import io
 import json
@@ -12,6 +13,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 from pathlib import Path
@@ -728,6 +730,8 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
     step = ckpt["run"]["step"]
     assert 0 < step < 4000 and not (d / "meta.json").exists()
+    last_row = ckpt["run"]["curve"][-1] if ckpt["run"]["curve"] else {"updates": 0}
+    assert ckpt["run"]["losses"]["n"] == ckpt["run"]["updates"] - last_row["updates"]   # a row's losses survive
     restored = {}
     real_replay, real_sac = dmap.Replay.load_state_dict, dmap.SAC.load_state_dict
 
@@ -1202,6 +1206,21 @@ def test_reproduce_tiny_grid_trains_caches_and_reevaluates(tmp_path):
     assert _tables(tmp_path / "b") == tables
 
 
+def test_the_cpu_estimate_counts_each_untrained_dependency_once():
+    cell = functools.partial(dmap.Cell, "hopper", sigma=0.3, seed=0)
+    est = functools.partial(dmap.estimate_cpu_s, profile="medium")
+    eval_s = est([cell("simple")]) - dmap._train_cpu_s(cell("simple"), "medium")
+    assert eval_s > 0
+    oracle, rma = dmap._train_cpu_s(cell("oracle"), "medium"), dmap._train_cpu_s(cell("rma"), "medium")
+    assert 0 < rma < oracle
+    assert est([cell("rma")]) == pytest.approx(eval_s + oracle + rma)            # its Oracle too
+    assert est([cell("oracle"), cell("rma")]) == pytest.approx(2 * eval_s + oracle + rma)   # once
+    assert est([cell("rma")], trained=lambda c: c.arch == "oracle") == pytest.approx(eval_s + rma)
+    dmap_s = dmap._train_cpu_s(cell("dmap"), "medium")
+    assert est([cell("dmap"), cell("dmap-ne")]) == pytest.approx(2 * eval_s + dmap_s)
+    assert est([cell("dmap-ne")], trained=lambda c: True) == pytest.approx(eval_s)
+
+
 def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     for args, message in ((["--tables", "tab:nope"], "unknown table"), (["--format", "xls"], "unknown format"),
                           (["--envs", ","], "empty list"), (["--jobs", "0"], "jobs")):
@@ -1278,6 +1297,19 @@ def test_a_stop_starts_no_queued_cell(monkeypatch):
         seen.append(task)
         stop["signal"] = signal.SIGINT            # as the driver's handler would
     assert len(seen) == 2 and stop["workers"] == []
+
+
+def test_cells_fork_only_while_the_heartbeat_is_not_printing(monkeypatch):
+    """A fork while the heartbeat thread holds stdout's lock could hang the child: _local_map
+    forks its pool only while holding the heartbeat's lock."""
+    monkeypatch.setattr(dmap, "_fill_cell_task", _half_second_cell)
+    busy = threading.Lock()
+    busy.acquire()                                 # the heartbeat is printing
+    threading.Timer(1.0, busy.release).start()
+    start = time.monotonic()
+    stop = {"signal": None, "workers": []}
+    assert len(list(dmap._local_map(list(range(2)), 2, stop, busy))) == 2
+    assert time.monotonic() - start >= 1.5        # waited for the lock, then 0.5 s of cells
 
 
 def test_a_grid_logs_the_cells_being_trained(tmp_path):
