@@ -606,6 +606,7 @@ class MorphEnv:
         state = robot.calc_state()
         self.potential = robot.calc_potential()  # no reward for the jump of the body's centre
         self.morphology = p
+        self.__dict__.pop("_masses", None)   # com_xy's: PyBullet gives the new body the old id
         return state.astype(np.float32)
 
 
@@ -669,6 +670,12 @@ class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._i = 0
         self._state, self._prev = obs, np.zeros(self.action_space.shape, np.float32)
         return self._obs(), info
+
+    def set_morphology(self, p):
+        """The body switched mid-episode (MorphEnv.set_morphology): the new body's s_t, while H(t)
+        keeps the pairs of the old one (what an adapting policy sees); returns the observation."""
+        self._state = self.env.unwrapped.set_morphology(p)
+        return self._obs()
 
     def step(self, action):
         action = np.asarray(action, np.float32)
@@ -2376,8 +2383,9 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
         while live.any():
             if switch is not None and t == switch[0]:
                 for i in np.flatnonzero(live):
-                    envs[i].unwrapped.set_morphology(switch[1][i])
-                    pos[i] = com_xy(envs[i])
+                    obs[i] = envs[i].set_morphology(switch[1][i])
+                    if trace:
+                        pos[i] = com_xy(envs[i])
                 morphology[:n] = torch.as_tensor(np.asarray(switch[1][:n]), dtype=torch.float32)
             for key in padded:
                 padded[key][:n] = torch.as_tensor(np.stack([o[key] for o in obs]))
@@ -3162,33 +3170,38 @@ NORMALISED_CLIP = (0.0, 3.0)   # a body where Oracle scores ~0 would otherwise g
 
 
 def fig_normalised(ctx):
-    """Per-body return / Oracle's return, DMAP and TCN, IID (test σ = train σ) and OOD; ratios
-    are clipped to NORMALISED_CLIP and the panel says how many were."""
+    """Per-body return / Oracle's return, DMAP and TCN, IID (test σ <= train σ, the paper's
+    definition) and OOD (test σ > train σ). A body where Oracle's return is <= 0 has no meaningful
+    ratio (two negative returns give a positive one): it is left out. Ratios are clipped to
+    NORMALISED_CLIP; the panel says how many bodies were left out and how many clipped."""
     fig, panels = _env_sigma_panels(ctx)
     missing = []
     for ax, (e, sigma) in panels:
-        data, labels, clipped, n = [], [], 0, 0
+        data, labels, clipped, dropped, n = [], [], 0, 0, 0
         for split in ("IID", "OOD"):
-            tests = [sigma] if split == "IID" else [t for t in SIGMAS_TEST if t != sigma]
+            tests = [t for t in SIGMAS_TEST if (t <= sigma) == (split == "IID")]
             for arch in ("dmap", "tcn"):
                 ratios = []
                 for t in tests:
                     r, oracle = _per_body(ctx, e, arch, sigma, t, missing), _per_body(ctx, e, "oracle", sigma, t, missing)
                     if r is not None and oracle is not None:
-                        ratios.append(r / np.where(np.abs(oracle) < 1e-6, np.nan, oracle))
-                if len(ratios) == len(tests):
-                    ratio = np.concatenate(ratios)[np.isfinite(np.concatenate(ratios))]
+                        ratios.append(r / np.where(oracle > 0, oracle, np.nan))
+                if ratios and len(ratios) == len(tests):
+                    ratio = np.concatenate(ratios)
+                    dropped += int((~np.isfinite(ratio)).sum())
+                    ratio = ratio[np.isfinite(ratio)]
                     clipped, n = clipped + int(((ratio < NORMALISED_CLIP[0]) | (ratio > NORMALISED_CLIP[1])).sum()), n + len(ratio)
                     data.append(np.clip(ratio, *NORMALISED_CLIP))
-                    labels.append(f"{ARCH_LABELS[arch]}\n{split}")
+                    labels.append(f"{ARCH_LABELS[arch]}\n{split} (σ {', '.join(map(str, tests))})")
         if data:
             parts = ax.violinplot(data, showmedians=True)
             for body, label in zip(parts["bodies"], labels):
                 body.set_color(ARCH_COLORS["dmap" if label.startswith("DMAP") else "tcn"])
-            ax.set_xticks(range(1, len(labels) + 1), labels)
+            ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=6)
         ax.axhline(1.0, color="k", lw=0.6, ls="--")
         ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}\n({clipped} of {n} ratios clipped to "
-                     f"[{NORMALISED_CLIP[0]:g}, {NORMALISED_CLIP[1]:g}])", ylabel="return / Oracle return")
+                     f"[{NORMALISED_CLIP[0]:g}, {NORMALISED_CLIP[1]:g}]; {dropped} bodies with Oracle <= 0 left out)",
+               ylabel="return / Oracle return")
     _require(missing, "Oracle-normalised rewards")
     return fig
 
@@ -3226,6 +3239,12 @@ def fig_attention(ctx):
     return fig
 
 
+def _squared_distances(a):
+    """||a_t - a_t'||^2 for every pair of rows, from the Gram matrix: T x T memory, not T x T x D."""
+    sq = np.einsum("ij,ij->i", a, a)
+    return np.maximum(sq[:, None] + sq[None] - 2.0 * a @ a.T, 0.0)
+
+
 def tangling(x, eps=None):
     """Russo et al. (2018): Q(t) = max_t' ||dx_t - dx_t'||^2 / (||x_t - x_t'||^2 + eps), per t.
 
@@ -3234,24 +3253,44 @@ def tangling(x, eps=None):
     dx, x = np.diff(x, axis=0), x[:-1]
     if eps is None:
         eps = 0.1 * np.mean(np.sum((x - x.mean(0)) ** 2, axis=1))
-    num = np.sum((dx[:, None] - dx[None]) ** 2, axis=-1)
-    den = np.sum((x[:, None] - x[None]) ** 2, axis=-1) + eps
-    return (num / den).max(axis=1)
+    return (_squared_distances(dx) / (_squared_distances(x) + eps)).max(axis=1)
 
 
-def _embed(data):
-    """2-D embedding: UMAP when umap-learn is installed, else PCA (said in the title)."""
+def _embed(data, k=3):
+    """k-D embedding: UMAP when umap-learn is installed, else PCA (said in the title)."""
     try:
         import umap
-        return umap.UMAP(n_components=2, random_state=0).fit_transform(data), "UMAP"
+        return umap.UMAP(n_components=k, random_state=0).fit_transform(data), "UMAP"
     except ImportError:
         centred = data - data.mean(0)
-        return centred @ np.linalg.svd(centred, full_matrices=False)[2][:2].T, "PCA"
+        return centred @ np.linalg.svd(centred, full_matrices=False)[2][:k].T, "PCA"
+
+
+def _windows_of(series, length=T):
+    """(steps, D) -> (steps - length + 1, D * length): the flattened last `length` rows at each step."""
+    return np.lib.stride_tricks.sliding_window_view(series, length, axis=0).reshape(len(series) - length + 1, -1)
+
+
+def embedded_trajectories(traces, n_s):
+    """The paper's analysis (§4, appendix on embeddings): the observations O(t) (N_S x T), the
+    actions A(t) (N_A x T) and the attention K(t) of each episode, each space embedded in 3-D over
+    all episodes together; -> ({space: [per-episode (steps, 3) trajectory]}, method). The steps are
+    those with a full window, t >= T - 1."""
+    keep = [tr for tr in traces if len(tr["x"]) > T + 1]
+    series = {"observations O(t)": [_windows_of(tr["x"][:, :n_s]) for tr in keep],
+              "actions A(t)": [_windows_of(tr["x"][:, n_s:]) for tr in keep],
+              "attention K(t)": [tr["K"].reshape(len(tr["K"]), -1)[T - 1:] for tr in keep]}
+    out, method = {}, None
+    for space, parts in series.items():
+        points, method = _embed(np.concatenate(parts)) if parts else (np.zeros((0, 3)), "PCA")
+        out[space] = np.split(points, np.cumsum([len(p) for p in parts])[:-1]) if parts else []
+    return out, method
 
 
 def fig_umap(ctx):
-    """K(t) and the (s, a) inputs of one episode for 3 bodies, embedded in 2-D, with tangling Q;
-    and Q(attention) vs Q(inputs), one point per IID test body."""
+    """As the paper: O(t), A(t) and K(t) embedded in 3-D (first two axes drawn) for 3 bodies, with
+    the tangling Q of each trajectory; and Q(attention) vs Q(observations), Q(actions) per IID
+    test body."""
     plt, e, sigma = _plt(), ctx["envs"][0], ctx["sigmas"][0]
     missing = []
     actors = _actors(ctx, e, "dmap", sigma, missing)
@@ -3259,21 +3298,23 @@ def fig_umap(ctx):
     bodies = load_testset(e, sigma)[0][:max(3, ctx["analysis_bodies"])]
     traces = trace_bodies(actors[0], e, bodies, ctx["episode_steps"])
     ctx.get("log", lambda *_: None)(f"    umap: {len(traces)}/{len(traces)} episodes")
-    fig, axes = plt.subplots(1, 3, figsize=(10, 3))
-    for ax, key, title in ((axes[0], "K", "attention K(t)"), (axes[1], "x", "inputs (s_t, a_t)")):
-        series = [tr[key].reshape(len(tr[key]), -1) for tr in traces[:3]]
-        points, method = _embed(np.concatenate(series))
-        start = 0
-        for i, s in enumerate(series):
-            q = tangling(s).mean() if len(s) > 2 else float("nan")
-            ax.plot(*points[start:start + len(s)].T, lw=0.8, label=f"body {i}: mean Q = {q:.3g}")
-            start += len(s)
-        ax.set(title=f"{title}, {method}", xticks=[], yticks=[])
+    trajectories, method = embedded_trajectories(traces, len(STATE_NAMES[e]))
+    q = {space: np.array([tangling(p).mean() for p in parts]) for space, parts in trajectories.items()}
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3))
+    for ax, (space, parts) in zip(axes, trajectories.items()):
+        for i, points in enumerate(parts[:3]):
+            ax.plot(*points[:, :2].T, lw=0.8, label=f"body {i}: mean Q = {q[space][i]:.3g}")
+        ax.set(title=f"{space}, {method}", xticks=[], yticks=[])
         legend(ax, fontsize=6)
-    q = np.array([[tangling(tr["x"]).mean(), tangling(tr["K"].reshape(len(tr["K"]), -1)).mean()]
-                  for tr in traces if len(tr["x"]) > 2])
-    axes[2].scatter(*q.T, s=8, color=ARCH_COLORS["dmap"])
-    axes[2].set(xlabel="mean Q of the inputs", ylabel="mean Q of the attention", title="tangling, per test body")
+    attention = q["attention K(t)"]
+    for space, color in (("observations O(t)", ARCH_COLORS["dmap"]), ("actions A(t)", ARCH_COLORS["tcn"])):
+        axes[3].scatter(q[space], attention, s=8, color=color, label=space.split()[0])
+    if len(attention):
+        top = max(float(np.max(list(q.values()))), 1e-9)
+        axes[3].plot([0, top], [0, top], color="k", lw=0.6, ls="--")
+    axes[3].set(xlabel="mean Q of the inputs", ylabel="mean Q of the attention",
+                title=f"tangling, per test body ({len(attention)} with > {T + 1} steps)")
+    legend(axes[3], fontsize=6)
     note = "" if method == "UMAP" else " (umap-learn is not installed: PCA instead; pip install umap-learn)"
     fig.suptitle(f"{ENV_LABELS[e]}, σ = {sigma}, DMAP seed {ctx['seeds'][0]}{note}")
     return fig
@@ -3328,10 +3369,11 @@ def fig_adaptation(ctx):
             w = np.array([_windows(tr["speed"], n) for a in _counted(ctx, label, arch_actors, len(bodies))
                           for tr in trace_bodies(a, e, bodies, steps, np.roll(bodies, -1, 0) if switch else None)])
             mean = np.nanmean(w, 0)
+            # over the episodes still running in each window (a fallen body's windows are NaN)
+            sem = np.nanstd(w, 0, ddof=1) / np.sqrt(np.maximum(np.isfinite(w).sum(0), 1))
             t = WINDOW * (np.arange(n) + 0.5)
             ax.plot(t, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], marker="o", ms=2)
-            ax.fill_between(t, mean - np.nanstd(w, 0) / np.sqrt(len(w)), mean + np.nanstd(w, 0) / np.sqrt(len(w)),
-                            color=ARCH_COLORS[arch], alpha=0.25, lw=0)
+            ax.fill_between(t, mean - sem, mean + sem, color=ARCH_COLORS[arch], alpha=0.25, lw=0)
     axes[0].set(title=f"{ENV_LABELS[e]}: from rest, unseen body", xlabel="step", ylabel="COM speed (m/s)")
     fig.suptitle(f"mean ± SEM over {len(actors['dmap'])} seeds × {len(bodies)} IID test bodies", fontsize=8)
     axes[1].axvline(steps // 2, color="k", lw=0.6, ls="--")
@@ -3594,7 +3636,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
               "attention, UMAP, sweep and adaptation analyses).")
 @click.option("--seeds", default="0-2", show_default=True)
 @click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE, show_default=True,
-              help="Test bodies per test set (eval files of that size; analyses run that many).")
+              help="Test bodies per test set of the tables' figures (eval files of that size; the analyses run --analysis-bodies).")
 @click.option("--analysis-bodies", type=click.IntRange(1, TESTSET_SIZE), default=ANALYSIS_BODIES, show_default=True,
               help="IID test bodies per seed that the attention, UMAP and adaptation analyses run (100: all).")
 @click.option("--episode-steps", type=click.IntRange(WINDOW, MAX_EPISODE_STEPS), default=MAX_EPISODE_STEPS,

@@ -225,6 +225,27 @@ def test_set_morphology_switches_mid_episode(env_name):
     np.testing.assert_array_equal(info["morphology"], p2)
 
 
+def test_a_switched_body_is_seen_at_once_and_weighed_anew():
+    """After a mid-episode switch the policy's s_t is the new body's (H(t) keeps the old pairs),
+    and the centre of mass uses the new body's link masses (PyBullet reuses the body id)."""
+    env = dmap.make_env("hopper")
+    env.reset(seed=0)
+    for _ in range(10):
+        env.step(np.zeros(env.action_space.shape, np.float32))
+    u = env.unwrapped
+    dmap.com_xy(env)
+    old_masses = u._masses[1].copy()
+    history = env._obs()["history"]
+    obs = env.set_morphology(np.full(len(dmap.MORPHOLOGY_NAMES["hopper"]), 0.4))
+    np.testing.assert_array_equal(obs["state"], u.robot.calc_state().astype(np.float32))
+    np.testing.assert_array_equal(obs["history"], history)
+    dmap.com_xy(env)
+    masses = [u._p.getDynamicsInfo(u.robot.objects[0], j)[0] for j in range(-1, u._p.getNumJoints(u.robot.objects[0]))]
+    np.testing.assert_allclose(u._masses[1], masses)
+    assert not np.allclose(u._masses[1], old_masses)       # thicker, longer limbs weigh more
+    env.close()
+
+
 def test_no_temp_files_left_behind():
     before = body_files()
     env = gym.make(dmap.GYM_IDS["walker"], sigma=0.5)
