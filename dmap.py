@@ -3169,6 +3169,18 @@ def fig_intensity(ctx):
 NORMALISED_CLIP = (0.0, 3.0)   # a body where Oracle scores ~0 would otherwise give a ratio of +-100
 
 
+def split_tests(sigma):
+    """The test σs that are IID for training σ (test σ <= train σ, the paper's §4) and the OOD ones."""
+    return {"IID": [t for t in SIGMAS_TEST if t <= sigma], "OOD": [t for t in SIGMAS_TEST if t > sigma]}
+
+
+def oracle_ratios(returns, oracle):
+    """Per-body return / Oracle's return, where Oracle's is > 0 (two negative returns would give a
+    positive ratio); -> (the ratios, how many bodies were left out)."""
+    ratio = np.asarray(returns, float) / np.where(np.asarray(oracle) > 0, oracle, np.nan)
+    return ratio[np.isfinite(ratio)], int((~np.isfinite(ratio)).sum())
+
+
 def fig_normalised(ctx):
     """Per-body return / Oracle's return, DMAP and TCN, IID (test σ <= train σ, the paper's
     definition) and OOD (test σ > train σ). A body where Oracle's return is <= 0 has no meaningful
@@ -3178,18 +3190,16 @@ def fig_normalised(ctx):
     missing = []
     for ax, (e, sigma) in panels:
         data, labels, clipped, dropped, n = [], [], 0, 0, 0
-        for split in ("IID", "OOD"):
-            tests = [t for t in SIGMAS_TEST if (t <= sigma) == (split == "IID")]
+        for split, tests in split_tests(sigma).items():
             for arch in ("dmap", "tcn"):
                 ratios = []
                 for t in tests:
                     r, oracle = _per_body(ctx, e, arch, sigma, t, missing), _per_body(ctx, e, "oracle", sigma, t, missing)
                     if r is not None and oracle is not None:
-                        ratios.append(r / np.where(oracle > 0, oracle, np.nan))
+                        ratios.append(oracle_ratios(r, oracle))
                 if ratios and len(ratios) == len(tests):
-                    ratio = np.concatenate(ratios)
-                    dropped += int((~np.isfinite(ratio)).sum())
-                    ratio = ratio[np.isfinite(ratio)]
+                    ratio = np.concatenate([r for r, _ in ratios])
+                    dropped += sum(d for _, d in ratios)
                     clipped, n = clipped + int(((ratio < NORMALISED_CLIP[0]) | (ratio > NORMALISED_CLIP[1])).sum()), n + len(ratio)
                     data.append(np.clip(ratio, *NORMALISED_CLIP))
                     labels.append(f"{ARCH_LABELS[arch]}\n{split} (σ {', '.join(map(str, tests))})")

@@ -1576,6 +1576,13 @@ def test_a_figure_with_missing_cells_says_which_and_the_others_build(tmp_path):
     assert (tmp_path / "figures" / "bodies.png").exists() and not (tmp_path / "figures" / "curves.png").exists()
 
 
+def test_normalised_rewards_split_iid_ood_as_the_paper_and_drop_negative_oracles():
+    assert dmap.split_tests(0.3) == {"IID": [0.1, 0.3], "OOD": [0.5, 0.7]}   # IID: test σ <= train σ
+    ratios, dropped = dmap.oracle_ratios([500.0, -300.0, 200.0, 10.0], [1000.0, -100.0, 0.0, 20.0])
+    np.testing.assert_allclose(ratios, [0.5, 0.5])   # -300 / -100 = 3 would read as 3x Oracle
+    assert dropped == 2
+
+
 def test_tangling_matches_a_hand_computed_value():
     x = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])   # dx: (1,0), (0,1), (-1,0)
     q = dmap.tangling(x, eps=0.5)
