@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import errno
 import functools
 import hashlib
 import io
@@ -3432,8 +3433,11 @@ class Cli(click.Group):
             ctx.exit(128 + e.signum)
         except OSError as e:   # a read-only or full disk, a missing mount: what and where, not a traceback
             where = f"{e.filename}: " if e.filename else ""
-            raise click.ClickException(f"{where}{e.strerror or e} (check that the directory is writable, or "
-                                       "point --artifacts / --out elsewhere)") from None
+            hint = ("check that the directory is writable, or point --artifacts / --out elsewhere"
+                    if isinstance(e, PermissionError) or e.errno in (errno.EROFS, errno.ENOSPC, errno.EDQUOT)
+                    else "a file missing or changed while this ran, e.g. a cell retrained at the same time? "
+                         "Rerun the command")
+            raise click.ClickException(f"{where}{e.strerror or e} ({hint})") from None
 
 
 MAX_LIST = 10_000   # seeds in one --seeds range: a typo like 0-1000000000 is an error, not a hang

@@ -18,6 +18,7 @@ import time
 
 from pathlib import Path
 
+import click
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -1462,6 +1463,22 @@ def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
         out = run_cli(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run_cli(*args)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert out.stderr.strip().startswith("Error:") and len(out.stderr.strip().splitlines()) == 1
+
+
+def test_an_os_error_is_one_line_whose_hint_fits_its_cause(tmp_path):
+    from click.testing import CliRunner
+    group = dmap.Cli()
+
+    @group.command()
+    @click.argument("kind")
+    def fail(kind):
+        raise PermissionError(13, "Permission denied", "/ro/x") if kind == "perm" else \
+            FileNotFoundError(2, "No such file or directory", "/a/meta.json")
+    perm, gone = (CliRunner().invoke(group, ["fail", k]) for k in ("perm", "gone"))
+    assert perm.exit_code == gone.exit_code == 1
+    assert "/ro/x: Permission denied (check that the directory is writable" in perm.output
+    assert "/a/meta.json: No such file" in gone.output and "writable" not in gone.output
+    assert "Traceback" not in perm.output + gone.output
 
 
 def test_bad_files_and_flags_are_one_error_line(tmp_path):
