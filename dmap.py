@@ -60,7 +60,7 @@ ARCH_LABELS = {"simple": "Simple", "oracle": "Oracle", "tcn": "TCN", "rma": "RMA
                "dmap-ne": "DMAP-ne"}
 ENV_LABELS = {"ant": "Ant", "half_cheetah": "Half Cheetah", "walker": "Walker", "hopper": "Hopper"}
 TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
-# Budgets (SPEC §4); every value can be overridden by a flag of `train`.
+# Budgets (SPEC §4); every value can be overridden by a flag of `train` (RMA_PROFILES' cannot).
 PROFILES = {
     "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2, "buffer_size": 4000,
               "log_every": 100, "checkpoint_every": 200},
@@ -72,6 +72,10 @@ PROFILES = {
     "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 10_000, "checkpoint_every": 100_000},
 }
+
+# The profile of the committed results (artifacts/): the default of train, eval's tables,
+# reproduce and figures, so that a bare command finds them. smoke is the tests'.
+DEFAULT_PROFILE = "medium"
 
 SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0,
                # where the paper is silent, the authors' RLlib 1.6 SAC (sac_torch_policy):
@@ -1654,7 +1658,7 @@ class TrainConfig:
     rma_max_steps: int = None
 
     @classmethod
-    def for_cell(cls, cell, profile="quick", device="cpu", **overrides):
+    def for_cell(cls, cell, profile=DEFAULT_PROFILE, device="cpu", **overrides):
         """The config of a cell at a profile; None overrides are ignored. `device` (the one the
         run trains on) decides the default precision."""
         check_trainable(cell.arch)
@@ -3516,7 +3520,7 @@ def _train_options(fn):
 @click.option("--arch", required=True, help=f"One of {', '.join(TRAINABLE)}.")
 @click.option("--sigma", type=float, default=0.1, show_default=True, help="Training perturbation sigma.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
+@click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE, show_default=True)
 @_train_options
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=DEFAULT_THREADS, show_default=True, help="Torch threads.")
@@ -3580,7 +3584,7 @@ def ablate(**kw):
 
 
 @cli.command()
-@click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
+@click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE, show_default=True)
 @click.option("--envs", default=",".join(ENV_NAMES), show_default=True)
 @click.option("--archs", default=",".join(ARCHS), show_default=True)
 @click.option("--sigmas", default=",".join(map(str, SIGMAS_TRAIN)), show_default=True)
@@ -3644,7 +3648,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
 
 @cli.command()
 @click.option("--which", default=",".join(FIGURES), show_default=True)
-@click.option("--profile", type=click.Choice(tuple(PROFILES)), default="quick", show_default=True)
+@click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE, show_default=True)
 @click.option("--envs", default="hopper", show_default=True)
 @click.option("--sigmas", default="0.3", show_default=True, help="Training sigmas (the first one for the "
               "attention, UMAP, sweep and adaptation analyses).")

@@ -1649,8 +1649,8 @@ def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_pa
     shutil.copytree(dmap.ROOT / "artifacts" / "hopper", tmp_path / "hopper")
     before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
     env_name, arch, sigma, seed = dataclasses.astuple(dmap.Artifacts.cell_at(cells[0]))
-    out = run_cli("reproduce", "--bodies", "3", "--envs", env_name, "--sigmas", str(sigma), "--seeds", "0-2",
-                  "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
+    out = run_cli("reproduce", "--bodies", "3", "--envs", env_name, "--archs", arch, "--sigmas", str(sigma),
+                  "--seeds", str(seed), "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
     assert out.returncode == 0, out.stderr
     assert run_cli("eval", "--env", env_name, "--arch", arch, "--sigma", str(sigma), "--seed", str(seed),
                    "--bodies", "3", "--test-sigma", str(sigma), "--artifacts", str(tmp_path)).returncode == 0
