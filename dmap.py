@@ -73,8 +73,8 @@ PROFILES = {
               "log_every": 10_000, "checkpoint_every": 100_000},
 }
 
-# The profile of the committed results (artifacts/): the default of train, eval's tables,
-# reproduce and figures, so that a bare command finds them. smoke is the tests'.
+# The profile of the committed results (artifacts/): the default of train, reproduce and
+# figures, so that a bare command finds them. smoke is the tests'.
 DEFAULT_PROFILE = "medium"
 
 SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0,
