@@ -3295,10 +3295,12 @@ def embedded_trajectories(traces, n_s):
     series = {"observations O(t)": [_windows_of(tr["x"][:, :n_s]) for tr in keep],
               "actions A(t)": [_windows_of(tr["x"][:, n_s:]) for tr in keep],
               "attention K(t)": [tr["K"].reshape(len(tr["K"]), -1)[T - 1:] for tr in keep]}
-    out, method = {}, None
+    if not keep:
+        return {space: [] for space in series}, "PCA"
+    out = {}
     for space, parts in series.items():
-        points, method = _embed(np.concatenate(parts)) if parts else (np.zeros((0, 3)), "PCA")
-        out[space] = np.split(points, np.cumsum([len(p) for p in parts])[:-1]) if parts else []
+        points, method = _embed(np.concatenate(parts))
+        out[space] = np.split(points, np.cumsum([len(p) for p in parts])[:-1])
     return out, method
 
 
@@ -3479,6 +3481,8 @@ def check_artifacts(artifacts, hint=""):
     return artifacts
 
 
+PROFILE_OPTION = click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE,
+                              show_default=True)
 ARTIFACTS_OPTION = click.option("--artifacts", type=click.Path(file_okay=False), show_default=True,
                                 default=lambda: os.environ.get("DMAP_ARTIFACTS", str(ROOT / "artifacts")),
                                 help="Root of the cached cells (a directory every worker sees).")
@@ -3520,7 +3524,7 @@ def _train_options(fn):
 @click.option("--arch", required=True, help=f"One of {', '.join(TRAINABLE)}.")
 @click.option("--sigma", type=float, default=0.1, show_default=True, help="Training perturbation sigma.")
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE, show_default=True)
+@PROFILE_OPTION
 @_train_options
 @click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=DEFAULT_THREADS, show_default=True, help="Torch threads.")
@@ -3529,7 +3533,7 @@ def _train_options(fn):
 def train_command(env_name, arch, sigma, seed, profile, device, threads, force, artifacts, **overrides):
     """Train one cell with SAC; resumes from its checkpoint, skips it when done.
 
-    Example: python dmap.py train --env hopper --arch dmap --sigma 0.3 --seed 0 --profile quick
+    Example: python dmap.py train --env hopper --arch dmap --sigma 0.3 --seed 0 --profile smoke
     """
     cfg = TrainConfig.for_cell(Cell(env_name, check_trainable(arch), sigma, seed), profile, pick_device(device),
                                **overrides)
@@ -3584,7 +3588,7 @@ def ablate(**kw):
 
 
 @cli.command()
-@click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE, show_default=True)
+@PROFILE_OPTION
 @click.option("--envs", default=",".join(ENV_NAMES), show_default=True)
 @click.option("--archs", default=",".join(ARCHS), show_default=True)
 @click.option("--sigmas", default=",".join(map(str, SIGMAS_TRAIN)), show_default=True)
@@ -3648,7 +3652,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
 
 @cli.command()
 @click.option("--which", default=",".join(FIGURES), show_default=True)
-@click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE, show_default=True)
+@PROFILE_OPTION
 @click.option("--envs", default="hopper", show_default=True)
 @click.option("--sigmas", default="0.3", show_default=True, help="Training sigmas (the first one for the "
               "attention, UMAP, sweep and adaptation analyses).")
