@@ -2673,8 +2673,8 @@ def _ray_map(tasks, cpus_per_cell, stop):
     while pending:
         ready, pending = ray.wait(pending, num_returns=1, timeout=1.0)
         if stop["signal"] is not None:
-            # ray.cancel interrupts a running task as a SIGINT would: its cell checkpoints and raises
-            # Interrupted; give those a minute to do so (queued tasks just go)
+            # ray.cancel runs a running task's Python SIGINT handler (_thread.interrupt_main): its cell
+            # checkpoints and raises Interrupted; give those a minute to do so (queued tasks just go)
             for ref in pending:
                 ray.cancel(ref)
             ended, _ = ray.wait(pending, num_returns=len(pending), timeout=RAY_STOP_GRACE_S)
@@ -3338,10 +3338,11 @@ def fig_umap(ctx):
 
 
 def fig_limb_sweep(ctx):
-    """Ant: one leg shortened from 0 % to 100 % (p = -1 leaves a stub), DMAP return ± SEM."""
-    plt, sigma = _plt(), ctx["sigmas"][0]
+    """Ant: one leg shortened from 0 % to 100 % (p = -1 leaves a stub), DMAP return ± SEM over seeds,
+    one panel per training σ (the paper: a larger σ gives a more robust DMAP)."""
+    plt, sigmas = _plt(), ctx["sigmas"]
     missing = []
-    actors = _actors(ctx, "ant", "dmap", sigma, missing)
+    actors = {sigma: _actors(ctx, "ant", "dmap", sigma, missing) for sigma in sigmas}
     _require(missing, "ant limb sweep")
     names = MORPHOLOGY_NAMES["ant"]
     legs = [n for n in names if n.endswith("_leg_length")]
@@ -3349,16 +3350,20 @@ def fig_limb_sweep(ctx):
     bodies = np.zeros((len(legs) * len(fractions), len(names)))
     for i, leg in enumerate(legs):
         bodies[i * len(fractions):(i + 1) * len(fractions), names.index(leg)] = -fractions
-    returns = np.array([np.concatenate([evaluate_bodies(a, "ant", bodies[i:i + EVAL_BATCH], [EVAL_SEED] * len(
-        bodies[i:i + EVAL_BATCH]), max_episode_steps=ctx["episode_steps"])["returns"] for i in range(0, len(bodies), EVAL_BATCH)])
-        for a in actors]).reshape(len(actors), len(legs), len(fractions))
-    fig, ax = plt.subplots(figsize=(4, 2.8))
-    for i, leg in enumerate(legs):
-        mean = returns[:, i].mean(0)
-        sem = returns[:, i].std(0, ddof=1) / np.sqrt(len(actors)) if len(actors) > 1 else 0 * mean
-        ax.errorbar(100 * fractions, mean, yerr=sem, marker="o", ms=3, capsize=2, label=leg.replace("_length", ""))
-    ax.set(xlabel="leg shortened by (%)", ylabel="DMAP return", title=f"Ant, DMAP trained at σ = {sigma}")
-    legend(ax)
+    fig, axes = plt.subplots(1, len(sigmas), figsize=(4 * len(sigmas), 2.8), sharey=True, squeeze=False)
+    for ax, sigma in zip(axes[0], sigmas):
+        returns = np.array([np.concatenate([evaluate_bodies(a, "ant", bodies[i:i + EVAL_BATCH], [EVAL_SEED] * len(
+            bodies[i:i + EVAL_BATCH]), max_episode_steps=ctx["episode_steps"])["returns"]
+            for i in range(0, len(bodies), EVAL_BATCH)])
+            for a in _counted(ctx, f"limb sweep σ {sigma}", actors[sigma], len(bodies))])
+        returns = returns.reshape(len(actors[sigma]), len(legs), len(fractions))
+        for i, leg in enumerate(legs):
+            mean = returns[:, i].mean(0)
+            sem = returns[:, i].std(0, ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else 0 * mean
+            ax.errorbar(100 * fractions, mean, yerr=sem, marker="o", ms=3, capsize=2, label=leg.replace("_length", ""))
+        ax.set(xlabel="leg shortened by (%)", title=f"DMAP trained at σ = {sigma}")
+    axes[0][0].set_ylabel("Ant return")
+    legend(axes[0][0])
     return fig
 
 
@@ -3655,7 +3660,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
 @PROFILE_OPTION
 @click.option("--envs", default="hopper", show_default=True)
 @click.option("--sigmas", default="0.3", show_default=True, help="Training sigmas (the first one for the "
-              "attention, UMAP, sweep and adaptation analyses).")
+              "attention, UMAP and adaptation analyses; limb_sweep draws a panel for each).")
 @click.option("--seeds", default="0-2", show_default=True)
 @click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE, show_default=True,
               help="Test bodies per test set of the tables' figures (eval files of that size; the analyses run --analysis-bodies).")

@@ -1376,15 +1376,17 @@ def test_ctrl_c_stops_a_ray_grid_and_its_running_cell_checkpoints(tmp_path):
             "--address", "local", "--artifacts", str(tmp_path)]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 120
-    while not list(tmp_path.glob("hopper/*/sigma0.3/seed*/.lock")) and time.time() < deadline:
+    # a curve row: a cell is in its training loop (a Ctrl-C during its setup has nothing to save)
+    while not list(tmp_path.glob("hopper/*/sigma0.3/seed*/curve.csv")) and time.time() < deadline:
         time.sleep(0.2)
-    time.sleep(2.0)
+    time.sleep(0.5)
     p.send_signal(signal.SIGINT)
     stdout, stderr = p.communicate(timeout=150)
     assert p.returncode == 130 and "grid stopped by signal 2" in stderr, (stdout, stderr)
     assert "Traceback" not in stderr + stdout
     stopped = re.search(r"(\d+) stopped mid-cell \(([^;]*);", stderr)
-    assert int(stopped[1]) == len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/checkpoint.pt")))
+    # Ray's cancel calls _thread.interrupt_main(), which runs the cell's Python SIGINT handler
+    assert int(stopped[1]) >= 1 and int(stopped[1]) == len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/checkpoint.pt")))
     time.sleep(0.5)
     assert _process_group(p.pid) == []
 
@@ -1584,6 +1586,14 @@ def test_every_figure_builds_from_a_smoke_grid(figure_grid):
     for name in dmap.FIGURES:
         for ext in ("png", "pdf"):
             assert (figure_grid / "figures" / f"{name}.{ext}").stat().st_size > 1000, (name, ext)
+
+
+def test_the_limb_sweep_draws_a_panel_per_training_sigma_and_names_a_missing_one(figure_grid, tmp_path):
+    ctx = {"root": str(figure_grid), "profile": "smoke", "seeds": [0], "sweep_points": 2, "episode_steps": 30}
+    fig = dmap.fig_limb_sweep({**ctx, "sigmas": [0.3]})
+    assert len(fig.axes) == 1 and len(fig.axes[0].lines) >= 4   # one curve per leg
+    with pytest.raises(dmap.MissingCells, match="ant/dmap/sigma0.5/seed0"):
+        dmap.fig_limb_sweep({**ctx, "sigmas": [0.3, 0.5]})
 
 
 def test_a_figure_with_missing_cells_says_which_and_the_others_build(tmp_path):
