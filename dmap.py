@@ -1282,13 +1282,26 @@ def random_batch(env_name, batch_size, device="cpu", generator=None):
 # env worker processes with their process-wide settings. Uses sections 1-5.
 # =============================================================================================
 
+def _last_of_each(idx, value):
+    """The distinct indices of idx with the value of each one's last occurrence. A batch sampled
+    with replacement repeats slots; an indexed write with repeats is undefined (on CUDA any copy
+    may win, run to run), and the CPU's serial write keeps the last one: so do we, everywhere."""
+    uniq, inverse = torch.unique(idx, return_inverse=True)
+    if len(uniq) == len(idx):
+        return idx, value
+    position = torch.arange(len(idx), device=idx.device)
+    last = torch.zeros(len(uniq), dtype=torch.long, device=idx.device).scatter_reduce_(
+        0, inverse, position, "amax", include_self=False)
+    return uniq, value[last]
+
+
 class SumTree:
     """Priorities in a 64-ary sum tree (float64, on the replay's device); batched O(log n) ops.
 
     Wide nodes keep the tree 3-4 levels deep for a million slots, so one batched find or set is
     a few dozen tensor ops rather than the ~130 of a binary tree (the ops, not the flops, cost).
-    A min tree of the same shape beside it gives the smallest positive priority in O(1) (RLlib's
-    MinSegmentTree), where a scan of every leaf took ~9 % of an Oracle update.
+    A min tree of the same shape beside it gives the smallest positive priority from its top K
+    entries (RLlib's MinSegmentTree), where a scan of every leaf took ~9 % of an Oracle update.
     """
     K = 64
 
@@ -1313,6 +1326,7 @@ class SumTree:
         return self.levels[0][idx]
 
     def set(self, idx, value):
+        idx, value = _last_of_each(idx, value)
         self.levels[0][idx] = value
         self.mins[0][idx] = torch.where(value > 0, value, torch.inf)
         for i in range(1, len(self.levels)):
@@ -1354,8 +1368,9 @@ def memory_bytes(device):
 class Replay:
     """Each transition stored once, one stream per env worker; H(t) gathered by index (SPEC §4).
 
-    Slot j of stream e holds the pair (s_j, a_j), r_j, s'_j, terminated_j, the body p_j and
-    k_j, the steps since its episode began. H at j is the pairs j-T..j-1 of that stream, zero
+    Slot j of stream e holds the pair (s_j, a_j), r_j, s'_j, done_j (terminated; with
+    time_limit terminal also at the time limit), the body p_j and k_j, the steps since its
+    episode began. H at j is the pairs j-T..j-1 of that stream, zero
     where the distance exceeds k_j (before the episode began); H at j+1 is the pairs j-T+1..j.
     A slot is sampled only while the T slots before it still hold its history.
     """
@@ -1428,7 +1443,7 @@ class Replay:
 
     def gather(self, slots, history=True):
         """The SAC batch (section 5) at these slots; without `history` (Simple, Oracle) only the
-        previous pair is gathered, a 16th of the memory traffic."""
+        previous pair is gathered, 2 pairs instead of T + 1 = 31."""
         e, j = slots // self.cap, slots % self.cap
         back = T if history else 1
         d = torch.arange(back, -1, -1, device=self.device)                    # back..0 steps back
@@ -1647,8 +1662,8 @@ class TrainConfig:
     # networks and precision
     attention: str = _option("DMAP only: the paper's formula (default) or the authors' released computation.",
                              choices=ATTENTIONS)
-    precision: str = _option("Of the history encoders (tcn, rma, dmap). Default: bf16 where the hardware has "
-                             "it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
+    precision: str = _option("Of the history encoders (tcn, dmap; batches of 64 or more). Default: bf16 where "
+                             "the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
     # RMA phase 2 (rma only; RMA_HPARAMS, RMA_PROFILES)
     rma_lr: float = None
     rma_batch_size: int = None
@@ -1668,6 +1683,8 @@ class TrainConfig:
                   **({"attention": "formula"} if cell.arch == "dmap" else {}),
                   "precision": default_precision(cell.arch, device)}
         given = {k: v for k, v in overrides.items() if v is not None}
+        if given.get("batch_size", values["batch_size"]) < BF16_MIN_BATCH:
+            values["precision"] = "fp32"   # bf16 would not apply to these batches
         unknown = set(given) - set(values)
         if unknown:
             only = " (attention applies to dmap only)" if unknown == {"attention"} else ""
@@ -1690,9 +1707,13 @@ class TrainConfig:
         for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS}).items():
             if getattr(self, key) is not None:
                 check_choice(key, getattr(self, key), allowed)
-        if self.precision == "bf16" and self.arch not in ENCODER_ARCHS:
-            raise DmapError(f"--precision bf16 applies to {', '.join(ENCODER_ARCHS)} (their history encoders); "
-                            f"{self.arch} has none")
+        if self.precision == "bf16" and self.arch not in BF16_BY_DEFAULT:
+            why = (f"RMA phase 2 fits its adapter on batches of {self.rma_batch_size}, below bf16's {BF16_MIN_BATCH}"
+                   if self.arch == "rma" else "it has no history encoder")
+            raise DmapError(f"--precision bf16 applies to {' and '.join(BF16_BY_DEFAULT)}, not {self.arch}: {why}")
+        if self.precision == "bf16" and self.batch_size < BF16_MIN_BATCH:
+            raise DmapError(f"--precision bf16 runs batches of at least {BF16_MIN_BATCH} in bf16; --batch-size "
+                            f"{self.batch_size} would run fp32 while the config said bf16: use --precision fp32")
 
     @property
     def cell(self):

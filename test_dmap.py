@@ -698,6 +698,16 @@ def test_sum_tree_find_is_the_cumsum_search(n):
     assert torch.equal(restored.tree, tree.tree)
 
 
+def test_a_sum_tree_write_with_repeated_slots_keeps_each_slots_last_value():
+    """A batch sampled with replacement repeats slots: the CPU's serial write keeps the last value,
+    an unordered (CUDA) one any; the tree keeps the last, so every device agrees."""
+    tree = dmap.SumTree(130, "cpu")
+    tree.set(torch.tensor([3, 70, 3, 129, 70, 3]), torch.tensor([1.0, 2.0, 4.0, 8.0, 16.0, 32.0], dtype=torch.float64))
+    leaves = tree.leaves(torch.arange(130))
+    assert leaves[3] == 32.0 and leaves[70] == 16.0 and leaves[129] == 8.0 and leaves.sum() == 56.0
+    assert tree.total() == 56.0 and tree.min_positive() == 8.0
+
+
 def test_replay_stores_each_transition_once():
     replay = dmap.Replay("ant", 2, 20_000, prioritized=False)
     n_s, n_a, n_p = dmap.env_dims("ant")
@@ -913,8 +923,13 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
     assert "critic_loss" in dmap.config_diff(legacy, smoke_cfg().as_dict())
     with pytest.raises(dmap.DmapError, match="attention applies to dmap only"):
         smoke_cfg(attention="released")
-    with pytest.raises(dmap.DmapError, match="--precision bf16 applies to tcn, rma, dmap"):
+    with pytest.raises(dmap.DmapError, match="--precision bf16 applies to dmap and tcn, not simple"):
         smoke_cfg(precision="bf16")
+    # bf16 that would never run is refused, not recorded: RMA's batches of 32, a --batch-size below 64
+    with pytest.raises(dmap.DmapError, match="RMA phase 2 fits its adapter on batches of 32"):
+        smoke_cfg(arch="rma", precision="bf16")
+    with pytest.raises(dmap.DmapError, match="--batch-size 32 would run fp32"):
+        smoke_cfg(arch="dmap", precision="bf16", batch_size=32)
     with pytest.raises(dmap.DmapError, match="unknown critic_loss"):
         smoke_cfg(critic_loss="l1")
     rows = (d / "curve.csv").read_text().splitlines()
@@ -938,6 +953,7 @@ def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_pat
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": True)
     assert [smoke_cfg(arch=a).precision for a in ("oracle", "tcn", "dmap")] == \
         ["fp32", "bf16", "bf16"]                                    # bf16 only where the bench measured a gain
+    assert smoke_cfg(arch="dmap", batch_size=32).precision == "fp32"   # bf16 would not apply to its batches
 
 
 def test_threads_default_to_one_per_process():
