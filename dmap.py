@@ -172,9 +172,12 @@ def write_atomic(path, data):
 def read_json(path, fix):
     """A JSON file of ours; a truncated or edited one is one clear error that says `fix`."""
     try:
-        return json.loads(Path(path).read_text())
+        data = json.loads(Path(path).read_text())
     except ValueError as e:
         raise DmapError(f"{path} is corrupt ({e}): {fix}") from None
+    if not isinstance(data, dict):
+        raise DmapError(f"{path} is corrupt (a JSON {type(data).__name__}, not an object): {fix}")
+    return data
 
 
 def _torch_load(path, data=None):
@@ -1577,6 +1580,8 @@ class Cell:
         check_env_name(self.env)
         check_choice("arch", self.arch, ARCHS)
         object.__setattr__(self, "sigma", check_sigma(self.sigma))
+        if round(self.sigma, 3) != self.sigma:   # cells are named by σ: 0.30000000001 would be another cell
+            raise DmapError(f"a cell's sigma has at most 3 decimals, got {self.sigma!r}")
         if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool) or not 0 <= self.seed <= MAX_SEED:
             raise DmapError(f"seed must be an integer in 0..{MAX_SEED}, got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
@@ -1771,6 +1776,20 @@ def code_version():
             "dmap_py_sha256": LOADED_SHA256}
 
 
+@functools.cache
+def machine():
+    """The CPU a run or an eval ran on. Numbers repeat on the same CPU model; another one takes
+    other kernel paths in MKL / oneDNN, which round differently, and an episode can diverge (a
+    Hopper that falls on one CPU hops on another)."""
+    import platform
+    model = None
+    with contextlib.suppress(OSError):
+        model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                      if line.startswith("model name")), None)
+    return {"cpu_model": model or platform.processor() or platform.machine(),
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
+
+
 def run_meta(cfg, code, extra):
     """Versions, commit, host and budget of a run (meta.json). code: code_version() at the start
     of each segment of the run, with its env step; a resumed run lists the later ones."""
@@ -1778,7 +1797,7 @@ def run_meta(cfg, code, extra):
     first, *resumes = code
     return {"profile": cfg.profile, "git_commit": first["git_commit"], "dmap_py_modified": first["dmap_py_modified"],
             "dmap_py_sha256": first.get("dmap_py_sha256"), **({"resumes": resumes} if resumes else {}),
-            "host": platform.node(), "cpu": platform.processor() or platform.machine(),
+            "host": platform.node(), "cpu": platform.processor() or platform.machine(), "machine": machine(),
             "versions": {"python": platform.python_version(), "torch": torch.__version__,
                          "numpy": np.__version__, "gymnasium": gym.__version__,
                          "pybullet": pybullet.getAPIVersion()},
@@ -1797,9 +1816,11 @@ def finish_cell(d, cfg, actor, run, device, threads, **extra):
 
 
 def check_policy_file(d):
-    """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps);
-    returns meta.json and the bytes checked (load those, not the file again: a retrain may
-    replace it in between)."""
+    """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps) and
+    hold the weights of the cell whose directory it is in (a policy copied from another cell would
+    be evaluated under this one's name); returns meta.json and the loaded policy (of the bytes
+    checked, not the file read again: a retrain may replace it in between)."""
+    d = Path(d)
     meta = read_json(d / "meta.json", "retrain the cell with --force")
     try:
         data = (d / "policy.pt").read_bytes()
@@ -1809,7 +1830,18 @@ def check_policy_file(d):
     if not ok:
         raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
-    return meta, data
+    state = _torch_load(d / "policy.pt", data)
+    cfg = state.get("config") if isinstance(state, dict) else None
+    try:
+        here = Artifacts.cell_at(d)
+    except DmapError:   # a cell directory copied elsewhere has no name to compare
+        return meta, state
+    theirs = tuple(cfg.get(k) for k in ("env", "arch", "sigma", "seed")) if isinstance(cfg, dict) else None
+    if theirs != (here.env, here.arch, here.sigma, here.seed):
+        shown = "/".join(map(str, theirs)) if theirs else "no cell's"
+        raise DmapError(f"{d / 'policy.pt'} holds the weights of {shown}, not of {here.label}: it was "
+                        "copied or moved here; put it back or retrain the cell with --force")
+    return meta, state
 
 
 def load_policy(d):
@@ -1818,28 +1850,38 @@ def load_policy(d):
     for name in ("policy.pt", "meta.json"):
         if not (d / name).exists():
             raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
-    _, data = check_policy_file(d)
-    state = _torch_load(d / "policy.pt", data)
+    _, state = check_policy_file(d)
     cfg = state["config"]
     actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
     actor.load_state_dict(state["actor"])
     return actor.eval().requires_grad_(False), cfg
 
 
-def load_eval(path, env_name, test_sigma, field="returns"):
-    """(per-body values of `field`, the checksum of the policy evaluated) of one eval file,
-    refused when its test set is no longer ours; the values are None for a field the file lacks
-    (speeds before they were kept)."""
+EVAL_FIELDS = ("returns", "lengths", "distances", "speeds")   # per test body
+
+
+def load_eval(path, cell, test_sigma, field="returns"):
+    """(per-body values of `field`, the checksum of the policy evaluated) of one eval file of
+    `cell`; the values are None for a field the file lacks (speeds before they were kept). A
+    DmapError says why a file cannot be used: corrupt, another cell's or test set's, lists of
+    unequal lengths, or a value that is not finite (`eval` and `reproduce` evaluate it again)."""
     try:
         data = json.loads(Path(path).read_text())
-        values = None if field not in data else np.asarray(data[field], dtype=np.float64)
+        lists = {k: np.asarray(data[k], dtype=np.float64) for k in EVAL_FIELDS if k in data}
         stored, policy = data["testset_sha256"], data["policy_sha256"]
+        whose = (data["env"], data["arch"], data["train_sigma"], data["seed"], data["test_sigma"])
     except (ValueError, KeyError, TypeError) as e:
-        raise DmapError(f"{path} is corrupt ({e}): delete it and re-run `python dmap.py eval`") from None
-    if stored != load_testset(env_name, test_sigma)[1]:
-        raise DmapError(f"{path} was evaluated on another test set (checksum mismatch): delete it "
-                        "and re-run `python dmap.py eval`")
-    return values, policy
+        raise DmapError(f"{path} is corrupt ({type(e).__name__}: {e})") from None
+    if whose != (cell.env, cell.arch, cell.sigma, cell.seed, test_sigma):
+        raise DmapError(f"{path} is the eval of {'/'.join(map(str, whose[:4]))} on σ {whose[4]}, not of "
+                        f"{cell.label} on σ {test_sigma}")
+    if stored != load_testset(cell.env, test_sigma)[1]:
+        raise DmapError(f"{path} was evaluated on another test set (checksum mismatch)")
+    if "returns" not in lists or len({v.shape for v in lists.values()}) != 1 or lists["returns"].ndim != 1:
+        raise DmapError(f"{path} is corrupt (its per-body lists differ in length)")
+    if not all(np.isfinite(v).all() for v in lists.values()):
+        raise DmapError(f"{path} is corrupt (a value that is not finite)")
+    return lists.get(field), policy
 
 
 # --- Artifacts: the layout of cached cells and the rules of "done" ----------------------------
@@ -1884,7 +1926,7 @@ class Artifacts:
                 shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
                 raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
             if name == "config.json" and (d / "meta.json").exists():
-                check_policy_file(d)
+                self.intact(cfg.cell)
                 return "done"
         return "resume" if (d / "checkpoint.pt").exists() else "new"
 
@@ -1937,15 +1979,39 @@ class Artifacts:
                         for p in created:
                             p.rmdir()
 
+    def intact(self, cell):
+        """(meta.json, config.json) of the weights `cell` evaluates (dmap-ne: the dmap cell's),
+        checked: policy.pt is the one meta.json names and this cell's, and an RMA cell's Oracle is
+        still the one it was distilled from (a retrained Oracle leaves it stale). DmapError: what
+        is wrong."""
+        d = self.dir(cell.source)
+        meta, _ = check_policy_file(d)
+        config = read_json(d / "config.json", "retrain the cell with --force")
+        oracle = self.dir(cell.source.needs) / "meta.json" if cell.source.arch == "rma" else None
+        if oracle is not None and oracle.exists() and "oracle_policy_sha256" in meta and \
+                read_json(oracle, "retrain that cell with --force").get("policy_sha256") != meta["oracle_policy_sha256"]:
+            raise DmapError(f"{d} was distilled from an Oracle that has since been retrained ({oracle.parent}): "
+                            "retrain it with --force")
+        return meta, config
+
+    def problem(self, cell):
+        """Why the trained weights `cell` evaluates cannot be used (corrupt, another cell's, a stale
+        RMA cell); None when they are intact or not trained (no meta.json, which marks them done)."""
+        if not (self.dir(cell.source) / "meta.json").exists():
+            return None
+        try:
+            self.intact(cell)
+        except (OSError, DmapError) as e:
+            return str(e)
+        return None
+
     def meta(self, cell, profile=None):
         """meta.json of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are trained
         and intact, and, when `profile` is given, trained with that profile's config (a flag that
         overrode a value makes another budget, whatever the profile's name); else None. Precision
         does not count: a bf16 cell is a result of its profile on a machine without bf16 too."""
-        d = self.dir(cell.source)
         try:
-            meta, _ = check_policy_file(d)
-            stored = read_json(d / "config.json", "retrain the cell with --force") if profile else None
+            meta, stored = self.intact(cell)
         except (OSError, DmapError):
             return None
         if profile is not None and (meta.get("profile") != profile or config_diff(
@@ -1968,13 +2034,17 @@ class Artifacts:
             c = dataclasses.replace(cell, seed=seed)
             path = self.eval_path(c, test_sigma, n_bodies)
             if path.exists() and (meta := self.meta(c, profile)) is not None:
-                values, policy = load_eval(path, cell.env, test_sigma, field)
-                if values is not None and len(values) == n_bodies and policy == meta["policy_sha256"]:
-                    found[seed] = values
+                with contextlib.suppress(DmapError):   # unusable: not evaluated (the grid evaluates it again)
+                    values, policy = load_eval(path, c, test_sigma, field)
+                    if values is not None and len(values) == n_bodies and policy == meta["policy_sha256"]:
+                        found[seed] = values
         return found
 
     def state(self, cell, profile, n_bodies):
-        """'evaluated', 'trained' (not evaluated on every test sigma) or 'missing'."""
+        """'evaluated', 'trained' (not evaluated on every test sigma), 'broken' (problem() says
+        why) or 'missing'."""
+        if self.problem(cell):
+            return "broken"
         if all(self.results(cell, [cell.seed], t, n_bodies, profile) for t in SIGMAS_TEST):
             return "evaluated"
         return "trained" if self.trained(cell, profile) is not None else "missing"
@@ -2174,6 +2244,10 @@ def _progress(enabled, length, label):
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
     """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
     artifacts = Artifacts(root)
+    d = artifacts.dir(cfg.cell)
+    if not force and d.is_dir() and not os.access(d, os.W_OK) and artifacts.status(cfg) == "done":
+        log(f"{d}: already trained with this config, skipped (read-only: no lock needed)")   # a mounted copy
+        return d
     with artifacts.lock(cfg.cell, log) as d:
         status = artifacts.retrain(cfg) if force else artifacts.status(cfg)
         if status == "done":
@@ -2475,7 +2549,12 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
     written, code = [], code_version()
     for test_sigma in test_sigmas:
         path = artifacts.eval_path(cell, test_sigma, n_bodies)
-        kept, policy = load_eval(path, env_name, test_sigma, "speeds") if path.exists() and not force else (None, None)
+        kept, policy = None, None
+        if path.exists() and not force:
+            try:
+                kept, policy = load_eval(path, cell, test_sigma, "speeds")
+            except DmapError as e:   # an eval is recomputed exactly from the same weights
+                log(f"{e}: evaluating it again")
         # redone: files from before speeds were kept, and those of weights since retrained
         if kept is not None and len(kept) == n_bodies and policy == meta["policy_sha256"]:
             continue
@@ -2490,7 +2569,7 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
         write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": cell.sigma, "seed": cell.seed,
                                        "test_sigma": test_sigma, "testset_sha256": sha,
                                        "profile": meta["profile"], "policy_sha256": meta["policy_sha256"],
-                                       "deterministic": True, "evaluated_at": code,
+                                       "deterministic": True, "evaluated_at": code, "machine": machine(),
                                        "returns": returns.round(6).tolist(), "lengths": out["lengths"].tolist(),
                                        "distances": out["distances"].round(6).tolist(),
                                        "speeds": out["speeds"].round(6).tolist()}) + "\n")
@@ -2992,14 +3071,16 @@ def render_table(table, fmt):
 @dataclasses.dataclass
 class GridReport:
     """What reproduce_grid found and did: each cell's state before, the cells it filled and those
-    that failed, the tables built afterwards (label -> build_table's dict), and the cells left
-    missing (not asked to train) with the CPU-hours they would take."""
+    that failed, the tables built afterwards (label -> build_table's dict), the cells left
+    missing (not asked to train) with the CPU-hours they would take, and the broken cells (cell ->
+    what is wrong; never retrained without --force)."""
     before: dict
     todo: list
     failed: dict
     tables: dict
     missing: list
     missing_cpu_h: float
+    broken: dict
 
 
 def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, train_missing=False, jobs=1,
@@ -3010,21 +3091,26 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     check_positive("cpus-per-cell", cpus_per_cell)
     cells = [Cell(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
     before = {c: Artifacts(root).state(c, profile, n_bodies) for c in cells}
-    counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing")}
+    counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing", "broken")}
+    broken = {c: Artifacts(root).problem(c) for c in cells if before[c] == "broken"}
     missing = [c for c in cells if before[c] == "missing"]
     cpu_h = estimate_cpu_s(missing, profile, n_bodies,
                            trained=lambda c: Artifacts(root).trained(c, profile) is not None) / 3600
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
-        f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)")
+        f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)"
+        + (f", broken {counts['broken']} (listed at the end)" if broken else ""))
     todo = [c for c in cells if before[c] == "trained" or (train_missing and before[c] == "missing")]
+    if todo and not train_missing and not os.access(root, os.W_OK):   # a read-only copy: tables only
+        log(f"{root} is read-only: {len(todo)} trained cells are not evaluated (shown as {MISSING})")
+        todo = []
     if todo and executor == "ray":
         start_ray(address)
         root = str(Path(root).resolve())   # the path every node sees
     failed = run_grid(root, todo, profile, n_bodies, jobs, train_missing, log=log, executor=executor,
                       cpus_per_cell=cpus_per_cell) if todo else {}
     built = {label: build_table(label, root, envs, sigmas, seeds, profile, n_bodies, compare_paper) for label in tables}
-    return GridReport(before, todo, failed, built, [c for c in missing if not train_missing], cpu_h)
+    return GridReport(before, todo, failed, built, [c for c in missing if not train_missing], cpu_h, broken)
 
 
 # =============================================================================================
@@ -3086,6 +3172,7 @@ def _trained(ctx, env_name, arch, sigma):
 
 
 def _require(missing, what):
+    missing = list(dict.fromkeys(missing))   # an RMA cell's Oracle may be asked for twice
     if missing:
         shown = ", ".join(missing[:6]) + (f" and {len(missing) - 6} more" if len(missing) > 6 else "")
         raise MissingCells(f"{what}: missing {shown} (python dmap.py reproduce --train ... fills them)")
@@ -3509,8 +3596,15 @@ def check_artifacts(artifacts, hint=""):
 
 PROFILE_OPTION = click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE,
                               show_default=True)
+def _nonempty_artifacts(ctx, param, value):
+    if not value:   # '' would be the working directory: cells scattered where the command ran
+        raise DmapError("--artifacts is empty: give the directory of the cached cells")
+    return value
+
+
 ARTIFACTS_OPTION = click.option("--artifacts", type=click.Path(file_okay=False), show_default=True,
                                 default=lambda: os.environ.get("DMAP_ARTIFACTS", str(ROOT / "artifacts")),
+                                callback=_nonempty_artifacts,
                                 help="Root of the cached cells (a directory every worker sees).")
 
 
@@ -3670,10 +3764,19 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
                    "CPU-hours. To fill them: python dmap.py reproduce --train --jobs N (same options)")
     click.echo(f"tables written to {out}" if unwritable is None else
                f"note: tables printed only, {out} is not writable ({unwritable}); --out DIR writes them elsewhere")
+    for cell, problem in report.broken.items():
+        source = cell.source
+        click.echo(f"broken: {cell.label}: {problem}\n  to retrain it: python dmap.py train --env {source.env} "
+                   f"--arch {source.arch} --sigma {source.sigma} --seed {source.seed} --profile {profile} --force "
+                   f"--artifacts {artifacts}", err=True)
     if report.failed:
         for cell, error in report.failed.items():
             click.echo(f"failed: {cell.label}: {error}", err=True)
-        raise DmapError(f"{len(report.failed)} of {len(report.todo)} cells failed (listed above); rerun to retry them")
+        raise DmapError(f"{len(report.failed)} of {len(report.todo)} cells failed (listed above); rerun to retry them"
+                        + (f"; {len(report.broken)} broken" if report.broken else ""))
+    if report.broken:
+        raise DmapError(f"{len(report.broken)} cells are broken (listed above, shown as {MISSING}): "
+                        "reproduce never retrains a trained cell; `train --force` does")
 
 
 @cli.command()
@@ -3699,7 +3802,7 @@ def figures(which, profile, envs, sigmas, seeds, n_bodies, analysis_bodies, epis
 
     Example: python dmap.py figures --envs hopper --sigmas 0.3 --seeds 0-2 --which curves,attention
     """
-    ctx = {"root": artifacts, "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
+    ctx = {"root": check_artifacts(artifacts), "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
            "sigmas": _list(sigmas, float, SIGMAS_TRAIN, "sigma"), "seeds": _list(seeds, int, what="seed"),
            "n_bodies": n_bodies, "analysis_bodies": analysis_bodies, "episode_steps": episode_steps,
            "sweep_points": sweep_points, "log": click.echo}

@@ -1113,14 +1113,65 @@ def test_dmap_ne_uses_the_dmap_weights_and_differs(trained_cells):
     assert files["dmap-ne"]["evaluated_at"] == dmap.code_version()   # the code that evaluated it
 
 
+def test_a_broken_cell_is_named_shown_missing_and_never_retrained(trained_cells, tmp_path):
+    root = tmp_path / "cells"
+    shutil.copytree(trained_cells, root)
+    art = dmap.Artifacts(root)
+    dm, orc, rma = (dmap.Cell("hopper", a, 0.3, 0) for a in ("dmap", "oracle", "rma"))
+    for name in ("policy.pt", "meta.json"):   # the Oracle's weights, with the meta.json that names them
+        shutil.copy(art.dir(orc) / name, art.dir(dm) / name)
+    with pytest.raises(dmap.DmapError, match="holds the weights of hopper/oracle/0.3/0, not of hopper/dmap/sigma0.3/seed0"):
+        dmap.load_policy(art.dir(dm))
+    meta = json.loads((art.dir(rma) / "meta.json").read_text())   # as if its Oracle had been retrained
+    (art.dir(rma) / "meta.json").write_text(json.dumps({**meta, "oracle_policy_sha256": "0" * 64}))
+    assert "distilled from an Oracle that has since been retrained" in art.problem(rma)
+    with pytest.raises(dmap.DmapError, match="retrain it with --force"):
+        dmap.train(dmap.TrainConfig.for_cell(rma, "smoke"), root, progress=False, log=lambda *_: None)
+    before = {c: (art.dir(c) / "policy.pt").read_bytes() for c in (dm, rma)}
+    out = run_cli("reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "dmap,oracle,rma", "--sigmas", "0.3",
+                  "--seeds", "0", "--bodies", "1", "--tables", "tab:iid_performance", "--train", "--artifacts", str(root))
+    assert out.returncode == 1 and "Traceback" not in out.stderr and "broken 2 (listed at the end)" in out.stdout
+    assert "broken: hopper/dmap/sigma0.3/seed0: " in out.stderr and "2 cells are broken" in out.stderr
+    assert "python dmap.py train --env hopper --arch rma --sigma 0.3 --seed 0 --profile smoke --force" in out.stderr
+    assert before == {c: (art.dir(c) / "policy.pt").read_bytes() for c in (dm, rma)}      # never retrained
+    assert art.results(dm, [0], 0.3, 1, "smoke") == {} and art.results(orc, [0], 0.3, 1, "smoke")
+    # an eval file of another cell, with lists of unequal lengths, or a NaN is evaluated again
+    p = art.eval_path(orc, 0.3, 1)
+    good = json.loads(p.read_text())
+    for bad, why in (({**good, "seed": 1}, "is the eval of hopper/oracle/0.3/1"),
+                     ({**good, "returns": good["returns"] * 2}, "lists differ in length"),
+                     ({**good, "speeds": [float("nan")]}, "not finite")):
+        p.write_text(json.dumps(bad))
+        assert art.results(orc, [0], 0.3, 1, "smoke") == {}
+        lines = []
+        assert dmap.evaluate_cell(root, orc, [0.3], n_bodies=1, log=lines.append) == [p]
+        assert why in lines[0] and "evaluating it again" in lines[0]
+        assert json.loads(p.read_text())["returns"] == good["returns"]
+    (art.dir(orc) / "config.json").write_text("[1, 2]")
+    with pytest.raises(dmap.DmapError, match=r"config.json is corrupt \(a JSON list, not an object\)"):
+        art.status(dmap.TrainConfig.for_cell(orc, "smoke"))
+
+
+def test_read_only_artifacts_print_the_tables_and_evaluate_nothing(trained_cells, monkeypatch):
+    lines = []
+    monkeypatch.setattr(dmap.os, "access", lambda path, mode: mode != os.W_OK)
+    report = dmap.reproduce_grid(trained_cells, ["hopper"], ["oracle"], [0.3], [0], "smoke", n_bodies=2,
+                                 tables=["tab:iid_performance"], log=lines.append)
+    assert report.before[dmap.Cell("hopper", "oracle", 0.3, 0)] == "trained" and report.todo == []
+    assert any("is read-only: 1 trained cells are not evaluated" in line for line in lines)
+    assert not dmap.Artifacts(trained_cells).eval_path(dmap.Cell("hopper", "oracle", 0.3, 0), 0.3, 2).exists()
+
+
 def _stand_in_cell(root, cell, profile="smoke", **overrides):
     """The files of a trained cell (config.json, policy.pt, meta.json) around made-up weights: what
     the tables check before they read its eval files. Returns the policy's checksum."""
     d = dmap.Artifacts(root).dir(cell)
     d.mkdir(parents=True, exist_ok=True)
-    policy = f"stand-in weights of {cell.label} {overrides}".encode()
-    (d / "policy.pt").write_bytes(policy)
     cfg = dmap.TrainConfig.for_cell(cell, profile, **overrides).as_dict()
+    buffer = io.BytesIO()
+    torch.save({"config": cfg, "actor": {}}, buffer)   # no weights: the tables never load them
+    policy = buffer.getvalue()
+    (d / "policy.pt").write_bytes(policy)
     (d / "config.json").write_text(json.dumps(cfg))
     sha = hashlib.sha256(policy).hexdigest()
     (d / "meta.json").write_text(json.dumps({"profile": profile, "policy_sha256": sha}))
@@ -1131,7 +1182,8 @@ def _write_eval(root, cell, test_sigma, profile="smoke", **fields):
     """An eval file of `cell` on test_sigma, of its stand-in policy."""
     sha = _stand_in_cell(root, cell, profile)
     dmap.write_atomic(dmap.Artifacts(root).eval_path(cell, test_sigma), json.dumps(
-        {**fields, "testset_sha256": dmap.load_testset(cell.env, test_sigma)[1], "profile": profile,
+        {"env": cell.env, "arch": cell.arch, "train_sigma": cell.sigma, "seed": cell.seed, "test_sigma": test_sigma,
+         **fields, "testset_sha256": dmap.load_testset(cell.env, test_sigma)[1], "profile": profile,
          "policy_sha256": sha}))
 
 
@@ -1508,6 +1560,10 @@ def test_bad_files_and_flags_are_one_error_line(tmp_path):
     for seeds in ("-1", "0-", "1-3-5", "2-1", "a"):
         fails("reproduce", f"--seeds={seeds}", "--artifacts", str(tmp_path), message="bad seed")
     fails("reproduce", "--artifacts", str(tmp_path / "mistyped"), message="does not exist")
+    fails("figures", "--artifacts", str(tmp_path / "mistyped"), message="does not exist")
+    fails("train", "--env", "hopper", "--arch", "simple", "--artifacts", "", message="--artifacts is empty")
+    fails("train", "--env", "hopper", "--arch", "simple", "--sigma", "0.30000000001", "--artifacts", str(tmp_path),
+          message="at most 3 decimals")
     fails("eval", "--env", "hopper", "--arch", "dmap", "--artifacts", str(tmp_path / "mistyped"), message="does not exist")
     assert not (tmp_path / "mistyped").exists()
     smoke = ["train", "--env", "hopper", "--arch", "simple", "--sigma", "0.3", "--profile", "smoke",
@@ -1651,21 +1707,32 @@ def committed_cells():
     return sorted(COMMITTED.dir(c) for c in cells if COMMITTED.eval_path(c, c.sigma).exists())
 
 
-def test_committed_cells_re_evaluate_to_their_stored_returns():
+def test_committed_cells_re_evaluate_to_their_stored_returns_on_the_cpu_that_evaluated_them():
+    """Bit for bit on the same CPU model; another CPU rounds differently in MKL / oneDNN and an
+    episode can diverge (on an AMD EPYC, DMAP seed 2's first σ 0.3 body hops for 1000 steps where
+    the Intel CPU that evaluated it recorded a fall at step 153), so a cell evaluated elsewhere is
+    re-evaluated twice here instead, which must agree."""
     cells = committed_cells()
     if not cells:
         pytest.skip("no trained cells are committed under artifacts/")
-    env_name, arch, sigma, seed = dataclasses.astuple(dmap.Artifacts.cell_at(cells[0]))
-    stored = json.loads(COMMITTED.eval_path(dmap.Cell(env_name, arch, sigma, seed), sigma).read_text())
-    actor, cfg = dmap.load_policy(cells[0])
-    assert cfg["profile"] == stored["profile"] and stored["policy_sha256"] == json.loads(
-        (cells[0] / "meta.json").read_text())["policy_sha256"]
-    bodies = dmap.load_testset(env_name, sigma)[0][:3]
-    out = dmap.evaluate_bodies(actor, env_name, bodies, range(3))
-    assert np.round(out["returns"], 6).tolist() == stored["returns"][:3]
-    assert out["lengths"].tolist() == stored["lengths"][:3]
-    if "speeds" in stored:
-        assert np.round(out["speeds"], 6).tolist() == stored["speeds"][:3]
+
+    def stored(d):
+        c = dmap.Artifacts.cell_at(d)
+        return c, json.loads(COMMITTED.eval_path(c, c.sigma).read_text())
+    here = [d for d in cells if stored(d)[1].get("machine") == dmap.machine()]
+    cell, evals = stored((here or cells)[0])
+    actor, cfg = dmap.load_policy(COMMITTED.dir(cell))
+    assert cfg["profile"] == evals["profile"] and evals["policy_sha256"] == json.loads(
+        (COMMITTED.dir(cell) / "meta.json").read_text())["policy_sha256"]
+    bodies = dmap.load_testset(cell.env, cell.sigma)[0][:3]
+    out = dmap.evaluate_bodies(actor, cell.env, bodies, range(3))
+    if not here:
+        again = dmap.evaluate_bodies(actor, cell.env, bodies, range(3))
+        assert all(np.array_equal(out[k], again[k]) for k in out)
+        pytest.skip(f"no committed eval was made on this CPU ({dmap.machine()['cpu_model']}); re-evaluation here repeats")
+    assert np.round(out["returns"], 6).tolist() == evals["returns"][:3]
+    assert out["lengths"].tolist() == evals["lengths"][:3]
+    assert np.round(out["speeds"], 6).tolist() == evals["speeds"][:3]
 
 
 def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_path):
