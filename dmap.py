@@ -214,7 +214,9 @@ with _quiet_stdout():
 # Each parameter: (name, kind, geoms). "thickness" scales the capsule/sphere radius of the
 # geoms by (1+p); "length" scales each geom's segment by (1+p) about its body's joint, and
 # moves what hangs from the segment (child bodies, other geoms of the body) with it.
-# Order = the paper's Table "Perturbation parameters": thickness first, then length.
+# Order = the paper's Table "Perturbation parameters": thickness first, then length. The Ant's
+# legs carry ant.xml's names, which do not match where they sit on a body rewarded for +x:
+# front_right is at (-0.2, +0.2), rear left; left_back rear right; right_back front right.
 MORPHOLOGY = {
     "ant": (
         ("torso_thickness", "thickness", ("torso_geom",)),
@@ -577,6 +579,7 @@ class MorphEnv:
         self.stateId = -1
         self.morphology = p
         self._x0, self._steps = float(self.robot.body_real_xyz[0]), 0
+        self.__dict__.pop("_masses", None)   # com_xy's: the new body has the old one's id
         return obs, {"morphology": p.copy()}
 
     def step(self, action):
@@ -601,6 +604,7 @@ class MorphEnv:
         joints = [(j, *client.getJointState(body, j)[:2]) for j in moving]
         base = client.getBasePositionAndOrientation(body), client.getBaseVelocity(body)
         start_z = robot.initial_z - self._lift
+        contacts = robot.feet_contact.copy()   # the stock reset zeroes them; the feet touch as before
         robot.xml, self._lift = perturbed_mjcf(self.env_name, p)
         robot.reset(client)  # the stock reset: load, power coefficients, feet, new joint noise
         body = robot.objects[0]
@@ -611,6 +615,7 @@ class MorphEnv:
         robot.initial_z = start_z + self._lift
         self.parts, self.jdict, self.ordered_joints, self.robot_body = robot.addToScene(
             client, self.stadium_scene.ground_plane_mjcf)
+        robot.feet_contact[:] = contacts
         state = robot.calc_state()
         self.potential = robot.calc_potential()  # no reward for the jump of the body's centre
         self.morphology = p

@@ -215,8 +215,10 @@ def test_set_morphology_switches_mid_episode(env_name):
     u = env.unwrapped
     angles = [j.get_position() for j in u.ordered_joints]
     p2 = np.full(len(dmap.MORPHOLOGY_NAMES[env_name]), 0.25)
+    contacts = u.robot.feet_contact.copy()
     u.set_morphology(p2)
     np.testing.assert_allclose([j.get_position() for j in u.ordered_joints], angles, atol=1e-9)
+    np.testing.assert_array_equal(u.robot.feet_contact, contacts)   # the stock reset would zero them
     shapes, _ = _shapes(u._p, u.robot.objects[0])
     _, (expect, _) = _loaded(env_name, p2)
     assert shapes == expect
@@ -244,6 +246,8 @@ def test_a_switched_body_is_seen_at_once_and_weighed_anew():
     masses = [u._p.getDynamicsInfo(u.robot.objects[0], j)[0] for j in range(-1, u._p.getNumJoints(u.robot.objects[0]))]
     np.testing.assert_allclose(u._masses[1], masses)
     assert not np.allclose(u._masses[1], old_masses)       # thicker, longer limbs weigh more
+    env.reset(seed=1)                                      # a reset reloads a body under that id too
+    assert "_masses" not in u.__dict__
     env.close()
 
 
