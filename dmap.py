@@ -1820,11 +1820,14 @@ def finish_cell(d, cfg, actor, run, device, threads, **extra):
     write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
 
 
-def check_policy_file(d):
+_WEIGHTS_CELL = {}   # policy sha256 -> the (env, arch, sigma, seed) its config names
+
+
+def check_policy_file(d, load=False):
     """policy.pt must be the file whose checksum meta.json recorded (truncation, edits, swaps) and
     hold the weights of the cell whose directory it is in (a policy copied from another cell would
     be evaluated under this one's name); returns meta.json and the loaded policy (of the bytes
-    checked, not the file read again: a retrain may replace it in between)."""
+    checked, not the file read again: a retrain may replace it in between) when `load`."""
     d = Path(d)
     meta = read_json(d / "meta.json", "retrain the cell with --force")
     try:
@@ -1835,13 +1838,17 @@ def check_policy_file(d):
     if not ok:
         raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
-    state = _torch_load(d / "policy.pt", data)
-    cfg = state.get("config") if isinstance(state, dict) else None
+    state = _torch_load(d / "policy.pt", data) if load else None
     try:
         here = Artifacts.cell_at(d)
     except DmapError:   # a cell directory copied elsewhere has no name to compare
         return meta, state
-    theirs = tuple(cfg.get(k) for k in ("env", "arch", "sigma", "seed")) if isinstance(cfg, dict) else None
+    if meta["policy_sha256"] not in _WEIGHTS_CELL:   # the same bytes hold the same cell: load them once
+        loaded = state if state is not None else _torch_load(d / "policy.pt", data)
+        cfg = loaded.get("config") if isinstance(loaded, dict) else None
+        _WEIGHTS_CELL[meta["policy_sha256"]] = tuple(cfg.get(k) for k in ("env", "arch", "sigma", "seed")) \
+            if isinstance(cfg, dict) else None
+    theirs = _WEIGHTS_CELL[meta["policy_sha256"]]
     if theirs != (here.env, here.arch, here.sigma, here.seed):
         shown = "/".join(map(str, theirs)) if theirs else "no cell's"
         raise DmapError(f"{d / 'policy.pt'} holds the weights of {shown}, not of {here.label}: it was "
@@ -1855,7 +1862,7 @@ def load_policy(d):
     for name in ("policy.pt", "meta.json"):
         if not (d / name).exists():
             raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
-    _, state = check_policy_file(d)
+    _, state = check_policy_file(d, load=True)
     cfg = state["config"]
     actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
     actor.load_state_dict(state["actor"])
