@@ -1144,7 +1144,8 @@ def test_a_broken_cell_is_named_shown_missing_and_never_retrained(trained_cells,
     good = json.loads(p.read_text())
     for bad, why in (({**good, "seed": 1}, "is the eval of hopper/oracle/0.3/1"),
                      ({**good, "returns": good["returns"] * 2}, "lists differ in length"),
-                     ({**good, "speeds": [float("nan")]}, "not finite")):
+                     ({**good, "speeds": [float("nan")]}, "not finite"),
+                     ({**good, "testset_sha256": "0" * 64}, "evaluated on another test set")):
         p.write_text(json.dumps(bad))
         assert art.results(orc, [0], 0.3, 1, "smoke") == {}
         lines = []
@@ -1323,9 +1324,10 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     _fixture_results(tmp_path, {"simple": 0.0}, seeds=(0,))
     path = dmap.Artifacts(tmp_path).eval_path(dmap.Cell("hopper", "simple", 0.3, 0), 0.3)
     path.write_text(path.read_text().replace('"testset_sha256": "', '"testset_sha256": "0'))
-    out = run_cli("reproduce", "--profile", "smoke", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0",
-                  "--artifacts", str(tmp_path))
-    assert out.returncode != 0 and "checksum mismatch" in out.stderr and "Traceback" not in out.stderr
+    cell = dmap.Cell("hopper", "simple", 0.3, 0)
+    with pytest.raises(dmap.DmapError, match="evaluated on another test set"):
+        dmap.load_eval(path, cell, 0.3)
+    assert dmap.Artifacts(tmp_path).state(cell, "smoke", 100) == "trained"   # reproduce evaluates it again
 
 
 TINY = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simple,oracle", "--sigmas", "0.3",
