@@ -3600,14 +3600,16 @@ def _list(text, cast, allowed=None, what="value"):
 
 
 def check_artifacts(artifacts, hint=""):
-    """A command that reads cached cells needs their directory (an empty --artifacts is the cwd)."""
-    if not artifacts or not Path(artifacts).is_dir():
+    """A command that reads cached cells needs their directory (ARTIFACTS_OPTION refuses '')."""
+    if not Path(artifacts).is_dir():
         raise DmapError(f"--artifacts {artifacts!r} does not exist: give the directory of the cached cells{hint}")
     return artifacts
 
 
 PROFILE_OPTION = click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE,
                               show_default=True)
+
+
 def _nonempty_artifacts(ctx, param, value):
     if not value:   # '' would be the working directory: cells scattered where the command ran
         raise DmapError("--artifacts is empty: give the directory of the cached cells")
