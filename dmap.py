@@ -3229,7 +3229,7 @@ def fig_curves(ctx):
             if not ax.lines:
                 ax.text(0.5, 0.5, f"no {column} in these curve.csv files\n(trained before it was recorded)",
                         ha="center", va="center", transform=ax.transAxes, color="0.4")
-            legend(ax, loc="upper left")
+            legend(ax, loc="best")   # "upper left" hid the early speed curves
     _require(missing, "learning curves")
     fig.suptitle(f"Learning curves, mean ± SEM over {len(ctx['seeds'])} seed(s), profile {ctx['profile']}")
     return fig

@@ -1444,10 +1444,12 @@ def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
 
 
 def test_ctrl_c_stops_a_ray_grid_and_its_running_cell_checkpoints(tmp_path):
-    """ray.cancel reaches a running cell as a SIGINT would: it checkpoints; queued cells never start."""
+    """ray.cancel reaches a running cell as a SIGINT would: it checkpoints; queued cells never start.
+    The quick profile: a smoke cell can finish its 600 steps between its first curve row and the
+    cancel (CI saw 0 cells stopped), a quick one is minutes from done."""
     pytest.importorskip("ray")
-    args = [sys.executable, dmap.__file__, *TINY[:-1], "--archs", "simple,oracle,tcn", "--train", "--executor", "ray",
-            "--address", "local", "--artifacts", str(tmp_path)]
+    args = [sys.executable, dmap.__file__, *TINY[:-1], "--profile", "quick", "--archs", "simple,oracle,tcn", "--train",
+            "--executor", "ray", "--address", "local", "--artifacts", str(tmp_path)]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 120
     # a curve row: a cell is in its training loop (a Ctrl-C during its setup has nothing to save)
