@@ -3229,7 +3229,10 @@ def fig_curves(ctx):
             if not ax.lines:
                 ax.text(0.5, 0.5, f"no {column} in these curve.csv files\n(trained before it was recorded)",
                         ha="center", va="center", transform=ax.transAxes, color="0.4")
-            legend(ax, loc="best")   # "upper left" hid the early speed curves
+            if column == "train_speed":   # headroom: a legend anywhere else hides the late speeds
+                low, high = ax.get_ylim()
+                ax.set_ylim(low, high + 0.3 * (high - low))
+            legend(ax, **({"loc": "upper right", "ncol": 2} if column == "train_speed" else {"loc": "best"}))
     _require(missing, "learning curves")
     fig.suptitle(f"Learning curves, mean ± SEM over {len(ctx['seeds'])} seed(s), profile {ctx['profile']}")
     return fig
