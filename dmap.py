@@ -3232,7 +3232,9 @@ def fig_curves(ctx):
             if column == "train_speed":   # headroom: a legend anywhere else hides the late speeds
                 low, high = ax.get_ylim()
                 ax.set_ylim(low, high + 0.3 * (high - low))
-            legend(ax, **({"loc": "upper right", "ncol": 2} if column == "train_speed" else {"loc": "best"}))
+                legend(ax, loc="upper right", ncol=2)
+            else:
+                legend(ax, loc="best")
     _require(missing, "learning curves")
     fig.suptitle(f"Learning curves, mean ± SEM over {len(ctx['seeds'])} seed(s), profile {ctx['profile']}")
     return fig
