@@ -100,6 +100,7 @@ RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "
                 "paper": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000}}
 ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
 PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
+CONVS = ("conv1d", "banded")         # how a history encoder's fp32 conv stack runs (TemporalConv)
 ENCODER_ARCHS = ("tcn", "rma", "dmap")
 # bf16 by default where `bench --what update` measured a gain (interleaved, quiet machine: dmap
 # 1.84x hopper, 2.02x ant; tcn 1.25x, 1.21x). RMA's phase 2 fits its adapter on batches of
@@ -107,7 +108,7 @@ ENCODER_ARCHS = ("tcn", "rma", "dmap")
 BF16_BY_DEFAULT = ("dmap", "tcn")
 # What a config written before a key existed meant (those cells were trained that way).
 LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
-                 "time_limit": "bootstrap", "attention": "formula", "precision": "fp32"}
+                 "time_limit": "bootstrap", "attention": "formula", "precision": "fp32", "conv": "conv1d"}
 NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not change the result
 
 
@@ -799,6 +800,19 @@ def default_precision(arch, device_type="cpu"):
     return "bf16" if arch in BF16_BY_DEFAULT and native_bf16(device_type) else "fp32"
 
 
+# The fp32 conv stack as banded GEMMs, where `bench --what update` measured it faster on a CPU
+# without native bf16 (AMD EPYC, AVX2 only; the README has the numbers): DMAP's one-channel rows.
+# Where bf16 is native, fp32 cells are rare and the Conv1d stays (nothing measured slower).
+BANDED_FP32_ARCHS = ("dmap",)
+
+
+def default_conv(arch, device_type="cpu"):
+    """The conv setting a new cell of `arch` gets on this machine: a rule on the CPU's flags only
+    (never a timing), so the same command on the same machine trains the same numbers."""
+    fast = arch in BANDED_FP32_ARCHS and device_type == "cpu" and not native_bf16(device_type)
+    return "banded" if fast else "conv1d"
+
+
 def precision_reason(arch, precision, device_type):
     """Why a run has this precision, for its log line."""
     if arch not in ENCODER_ARCHS:
@@ -809,6 +823,17 @@ def precision_reason(arch, precision, device_type):
     if precision == "bf16":
         return "native bf16 on this " + device_type if native else "asked for, but emulated on this " + device_type
     return "asked for" if native else f"this {device_type} has no native bf16 (AMX, AVX512-BF16 or CUDA)"
+
+
+# The fp32 banded conv (conv "banded") beats the Conv1d from ~32 samples (DMAP, AMD EPYC AVX2:
+# 1.04x hopper, 1.19x ant at 32; 0.69x, 0.73x at 2; bench --what update), so acting's one sample
+# per env worker keeps the Conv1d, while the update (256) and evaluation (EVAL_BATCH) run banded.
+BANDED_MIN_BATCH = 32
+
+
+def in_banded(conv, history):
+    """Whether a history encoder runs this fp32 batch's conv stack as banded GEMMs."""
+    return conv == "banded" and history.shape[0] >= BANDED_MIN_BATCH
 
 
 # bf16 pays off on the update's batches (256 samples: thousands of encoder rows); on the few
@@ -922,28 +947,30 @@ def relu_mlp(seq, x, bf16):
 class TemporalConv(nn.Module):
     """The TCN stack: Conv1d with 32 filters, k [5, 3, 3], s [4, 1, 1], no padding, ReLU.
 
-    x (N, c_in, T) -> (N, 32 * 3). In fp32 oneDNN's Conv1d is fastest (bench --what update). Under
-    bf16 autocast, `banded=True` runs each layer as one dense GEMM + ReLU (linear_relu) whose
-    matrix is scattered from the same Conv1d weights every forward (AMX runs it ~3x faster than
-    the bf16 conv at DMAP's C x B rows of one channel); the parameters, and so every checkpoint,
-    are the Conv1d's.
+    x (N, c_in, T) -> (N, 32 * 3). `banded=True` runs each layer as one dense GEMM + ReLU
+    (linear_relu) whose banded matrix is scattered from the same Conv1d weights every forward
+    (`as_gemms`), in bf16 under autocast, else in fp32; the parameters, and so every checkpoint,
+    are the Conv1d's either way. The caller decides per batch (DMAP under bf16: always, as AMX runs
+    the GEMM ~3x faster than the bf16 conv at its C x B rows of one channel; in fp32: in_banded).
+    A stack built with `gemms=False` has no band buffers and runs only the Conv1d.
     """
 
-    def __init__(self, c_in, banded=False):
+    def __init__(self, c_in, gemms=True):
         super().__init__()
-        layers, self.banded, length = [], banded, T
+        layers, length = [], T
         for i, (k, stride) in enumerate(CONV):
             layers += [nn.Conv1d(c_in, CONV_FILTERS, k, stride), nn.ReLU(inplace=True)]
-            if banded:
-                self.register_buffer(f"band{i}", band_index(c_in, length, CONV_FILTERS, k, stride), persistent=False)
+            if gemms:
+                self.register_buffer(f"band{i}", band_index(c_in, length, CONV_FILTERS, k, stride),
+                                     persistent=False)
             c_in, length = CONV_FILTERS, (length - k) // stride + 1
         self.net = nn.Sequential(*layers, nn.Flatten())
         self.out_len = conv_out_len(T)
 
-    def forward(self, x):
-        if self.banded and torch.is_autocast_enabled(x.device.type):
-            return self.as_gemms(x.to(torch.bfloat16))
-        return self.net(x)
+    def forward(self, x, banded=False):
+        if not banded:
+            return self.net(x)
+        return self.as_gemms(x.to(torch.bfloat16) if torch.is_autocast_enabled(x.device.type) else x)
 
     def as_gemms(self, x):
         """The same stack in x's dtype, each layer relu(x (N, c_in * l_in) @ W^T + b), W
@@ -1005,27 +1032,30 @@ class OracleActor(nn.Module):
 class TCNEncoder(nn.Module):
     """Per-step MLP[128, 32] on (s, a), the temporal conv stack, then a linear map to 4."""
 
-    def __init__(self, n_s, n_a, precision="fp32"):
+    def __init__(self, n_s, n_a, precision="fp32", conv="conv1d"):
         super().__init__()
         self.precision = check_choice("precision", precision, PRECISIONS)
+        self.conv_impl = check_choice("conv", conv, CONVS)
         self.step = mlp([n_s + n_a, 128, CONV_FILTERS], nn.ReLU(inplace=True))
-        self.conv = TemporalConv(CONV_FILTERS)   # 32 channels x B rows: the bf16 Conv1d beats the GEMM
+        # 32 channels x B rows: the bf16 Conv1d beats the GEMM, and so does the fp32 one (bench)
+        self.conv = TemporalConv(CONV_FILTERS, gemms=conv == "banded")
         self.out = nn.Linear(CONV_FILTERS * self.conv.out_len, N_Z)
 
     def forward(self, history):                              # (B, C, T)
         bf16 = in_bf16(self.precision, history)
+        banded = not bf16 and in_banded(self.conv_impl, history)
         with encoder_precision(bf16, history.device.type):   # the per-step MLP over B x T rows
-            z = self.out(self.conv(relu_mlp(self.step, history.transpose(1, 2), bf16).transpose(1, 2)))
+            z = self.out(self.conv(relu_mlp(self.step, history.transpose(1, 2), bf16).transpose(1, 2), banded))
         return z.float()
 
 
 class TCNActor(nn.Module):
     inputs = ("state", "prev_action", "history")
 
-    def __init__(self, n_s, n_a, n_p, precision="fp32"):
+    def __init__(self, n_s, n_a, n_p, precision="fp32", conv="conv1d"):
         super().__init__()
         self.n_a = n_a
-        self.encoder = TCNEncoder(n_s, n_a, precision)
+        self.encoder = TCNEncoder(n_s, n_a, precision, conv)
         self.policy = mlp([n_s + n_a + N_Z, 128, 128, 2 * n_a])
 
     def forward(self, obs):
@@ -1037,10 +1067,10 @@ class RMAActor(nn.Module):
     """RMA phase 2: a TCN adaptation module estimates z from H(t); the Oracle policy is frozen."""
     inputs = ("state", "prev_action", "history")
 
-    def __init__(self, n_s, n_a, n_p, precision="fp32"):
+    def __init__(self, n_s, n_a, n_p, precision="fp32", conv="conv1d"):
         super().__init__()
         self.oracle = OracleActor(n_s, n_a, n_p)
-        self.adapter = TCNEncoder(n_s, n_a, precision)
+        self.adapter = TCNEncoder(n_s, n_a, precision, conv)
         self.oracle.requires_grad_(False)
 
     def forward(self, obs):
@@ -1062,11 +1092,12 @@ class DMAPActor(nn.Module):
     """
     inputs = ("state", "prev_action", "history")
 
-    def __init__(self, n_s, n_a, n_p, attention="formula", precision="fp32"):
+    def __init__(self, n_s, n_a, n_p, attention="formula", precision="fp32", conv="conv1d"):
         super().__init__()
         self.n_a, self.released = n_a, check_choice("attention", attention, ATTENTIONS) == "released"
         self.precision = check_choice("precision", precision, PRECISIONS)
-        self.conv = TemporalConv(1, banded=True)
+        self.conv_impl = check_choice("conv", conv, CONVS)
+        self.conv = TemporalConv(1)
         self.features = mlp([CONV_FILTERS * self.conv.out_len, 128, 32], nn.ReLU(inplace=True))
         self.key = nn.Linear(32, n_a)
         self.value = nn.Linear(32, N_V)
@@ -1076,8 +1107,9 @@ class DMAPActor(nn.Module):
         """K (B, C, N_A), columns summing to 1 over channels, and E = K^T V (B, N_A, N_V)."""
         b, c, t = history.shape
         bf16 = in_bf16(self.precision, history)
+        banded = bf16 or in_banded(self.conv_impl, history)
         with encoder_precision(bf16, history.device.type):   # the softmax stays fp32
-            f = relu_mlp(self.features, self.conv(history.reshape(b * c, 1, t)), bf16).reshape(b, c, -1)
+            f = relu_mlp(self.features, self.conv(history.reshape(b * c, 1, t), banded), bf16).reshape(b, c, -1)
             k, v = self.key(f).float(), self.value(f).float()
         if self.released:
             K = torch.softmax(k.reshape(b, self.n_a, c), dim=2).transpose(1, 2)
@@ -1139,12 +1171,12 @@ def env_dims(env_name):
     return len(STATE_NAMES[env_name]), len(ACTION_NAMES[env_name]), len(MORPHOLOGY_NAMES[env_name])
 
 
-def build_nets(arch, env_name, attention="formula", precision="fp32"):
+def build_nets(arch, env_name, attention="formula", precision="fp32", conv="conv1d"):
     """(actor, critic) of an arch; `attention` is DMAP's option (the formula or the released code),
-    `precision` that of the history encoder (the archs that have one)."""
+    `precision` and `conv` those of the history encoder (the archs that have one)."""
     actor_cls, critic_cls = ARCH_NETS[check_choice("arch", arch, ARCH_NETS)]
     options = ({"attention": attention} if arch == "dmap" else {}) | \
-        ({"precision": precision} if arch in ENCODER_ARCHS else {})
+        ({"precision": precision, "conv": conv} if arch in ENCODER_ARCHS else {})
     return actor_cls(*env_dims(env_name), **options), critic_cls(*env_dims(env_name))
 
 
@@ -1674,6 +1706,8 @@ class TrainConfig:
                              choices=ATTENTIONS)
     precision: str = _option("Of the history encoders (tcn, dmap; batches of 64 or more). Default: bf16 where "
                              "the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
+    conv: str = _option("How the history encoder's fp32 conv stack runs (tcn, dmap, rma). Default: banded "
+                        "GEMMs for dmap on a CPU without native bf16, else conv1d (Conv1d).", choices=CONVS)
     # RMA phase 2 (rma only; RMA_HPARAMS, RMA_PROFILES)
     rma_lr: float = None
     rma_batch_size: int = None
@@ -1691,13 +1725,15 @@ class TrainConfig:
         values = {"buffer_size": REPLAY_SIZE[cell.env], "prioritized": PRIORITIZED[cell.env], **SAC_HPARAMS,
                   **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if cell.arch == "rma" else {}),
                   **({"attention": "formula"} if cell.arch == "dmap" else {}),
+                  **({"conv": default_conv(cell.arch, device)} if cell.arch in ENCODER_ARCHS else {}),
                   "precision": default_precision(cell.arch, device)}
         given = {k: v for k, v in overrides.items() if v is not None}
         if given.get("batch_size", values["batch_size"]) < BF16_MIN_BATCH:
             values["precision"] = "fp32"   # bf16 would not apply to these batches
         unknown = set(given) - set(values)
         if unknown:
-            only = " (attention applies to dmap only)" if unknown == {"attention"} else ""
+            only = {frozenset({"attention"}): " (attention applies to dmap only)",
+                    frozenset({"conv"}): f" (conv applies to {', '.join(ENCODER_ARCHS)} only)"}.get(frozenset(unknown), "")
             raise DmapError(f"unknown config keys {sorted(unknown)}{only}")
         return cls(**dataclasses.asdict(cell), profile=profile, **values | given)
 
@@ -1714,7 +1750,7 @@ class TrainConfig:
         if not 0 <= self.learning_starts < self.env_steps:
             raise DmapError(f"--learning-starts must be in 0..{self.env_steps - 1} (below --env-steps: "
                             f"random steps before the first update), got {self.learning_starts}")
-        for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS}).items():
+        for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS, "conv": CONVS}).items():
             if getattr(self, key) is not None:
                 check_choice(key, getattr(self, key), allowed)
         if self.precision == "bf16" and self.arch not in BF16_BY_DEFAULT:
@@ -1750,7 +1786,7 @@ class TrainConfig:
 
 def net_options(cfg):
     """What build_nets needs of a cell's config (a stored dict; cells from before these keys: the defaults)."""
-    return {"attention": cfg.get("attention", "formula"), "precision": cfg.get("precision", "fp32")}
+    return {key: cfg.get(key, LEGACY_CONFIG[key]) for key in ("attention", "precision", "conv")}
 
 
 def config_diff(stored, wanted, ignore=()):
@@ -2021,13 +2057,13 @@ class Artifacts:
         """meta.json of the weights `cell` evaluates (dmap-ne: the dmap cell's) if they are trained
         and intact, and, when `profile` is given, trained with that profile's config (a flag that
         overrode a value makes another budget, whatever the profile's name); else None. Precision
-        does not count: a bf16 cell is a result of its profile on a machine without bf16 too."""
+        and conv do not count: a bf16 or banded cell is a result of its profile on any machine."""
         try:
             meta, stored = self.intact(cell)
         except (OSError, DmapError):
             return None
         if profile is not None and (meta.get("profile") != profile or config_diff(
-                stored, TrainConfig.for_cell(cell.source, profile).as_dict(), ignore=("precision",))):
+                stored, TrainConfig.for_cell(cell.source, profile).as_dict(), ignore=("precision", "conv"))):
             return None
         return meta
 
@@ -2323,7 +2359,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
         log(f"replay: {replay.cap * n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
             f"({replay.nbytes() / (replay.cap * n_envs) / raw:.2f}x the raw transition size), "
             f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s); "
-            f"precision {cfg.precision} ({precision_reason(cfg.arch, cfg.precision, device)})")
+            f"precision {cfg.precision} ({precision_reason(cfg.arch, cfg.precision, device)})"
+            + (f", fp32 conv {cfg.conv}" if cfg.conv else ""))
         rollout = Rollout(cfg.env, cfg.sigma, n_envs, _env_seed(cfg.seed, s.step), time_limit=cfg.time_limit)
         try:
             with _progress(progress, cfg.env_steps, label) as bar:
@@ -2373,7 +2410,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     device = pick_device(device)
     torch.set_num_threads(check_positive("threads", threads))
     torch.manual_seed(cfg.seed)
-    oracle_cfg = dataclasses.replace(cfg, arch="oracle", precision=default_precision("oracle", device),
+    oracle_cfg = dataclasses.replace(cfg, arch="oracle", precision=default_precision("oracle", device), conv=None,
                                      **{f.name: None for f in dataclasses.fields(cfg) if f.name.startswith("rma_")})
     oracle_dir = Artifacts(root).dir(cfg.cell.needs)
     if Artifacts(root).trained(cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
@@ -2381,7 +2418,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
         train(oracle_cfg, root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
     oracle_sha = json.loads((oracle_dir / "meta.json").read_text())["policy_sha256"]
-    actor = RMAActor(*env_dims(cfg.env), precision=cfg.precision)
+    actor = RMAActor(*env_dims(cfg.env), precision=cfg.precision, conv=cfg.conv)
     actor.oracle.load_state_dict(oracle.state_dict())
     actor.to(device)
     opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg.rma_lr)
@@ -4052,8 +4089,34 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
                 lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
                              f"{r['bf16'] / r['fp32']:.2f}x fp32 ({r['fp32']:.1f}/s; interleaved rounds, "
                              f"medians; target >= {BF16_TARGETS[arch]}x)")
-    lines += [bench_joint_controllers(), bench_mlp_bf16()]
+    lines += bench_conv_fp32() + [bench_joint_controllers(), bench_mlp_bf16()]
     return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
+
+
+def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"), ("ant", "tcn"))):
+    """The fp32 history conv as Conv1d vs banded GEMMs, interleaved, on each path that runs it:
+    the SAC update (batch 256), acting (one sample per env worker), evaluation (EVAL_BATCH bodies)
+    and, for the TCN adapter, RMA phase 2's fit (forward + backward, batch rma_batch_size)."""
+    lines = []
+    for env_name, arch in cases:
+        sacs = {conv: SAC(arch, env_name, conv=conv) for conv in CONVS}
+        sacs["banded"].actor.load_state_dict(sacs["conv1d"].actor.state_dict())
+        batch = random_batch(env_name, SAC_HPARAMS["batch_size"])
+        paths = {"update": {c: functools.partial(sac.update, batch) for c, sac in sacs.items()}}
+        for path, b in (("acting", PROFILES[DEFAULT_PROFILE]["num_envs"]), ("eval", EVAL_BATCH)):
+            obs = random_batch(env_name, b)["obs"]
+            paths[path] = {c: functools.partial(torch.no_grad()(sac.actor), obs) for c, sac in sacs.items()}
+        if arch == "tcn":   # the RMA adapter is this encoder; phase 2 fits it on small batches
+            history = random_batch(env_name, RMA_HPARAMS["rma_batch_size"])["obs"]["history"]
+            paths["rma fit"] = {c: (lambda enc=sac.actor.encoder: enc(history).sum().backward())
+                                for c, sac in sacs.items()}
+        for path, fns in paths.items():
+            r = _interleaved(fns)
+            lines.append(f"conv fp32 {env_name:7s} {arch:4s} {path:7s}: conv1d {r['conv1d']:8.1f}/s, banded "
+                         f"{r['banded']:8.1f}/s = {r['banded'] / r['conv1d']:.2f}x")
+        lines.append(f"conv fp32 {env_name:7s} {arch:4s}: this CPU's rule picks {default_conv(arch)} "
+                     f"(banded where native bf16 is missing, for {', '.join(BANDED_FP32_ARCHS)})")
+    return lines
 
 
 def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
@@ -4139,19 +4202,23 @@ def bench_train(steps=3000, learning_starts=1000):
     lines, ours = [], {}
     with tempfile.TemporaryDirectory() as tmp:
         # hopper samples by priority (the paper's setting); SB3 samples uniformly, hence the extra run
-        runs = [("simple", 1.0, True, "fp32"), ("simple", 0.1, True, "fp32"), ("simple", 1.0, False, "fp32")] + [
-            ("dmap", utd, True, p) for utd in (1.0, 0.25) for p in ("fp32", "bf16") if p == "fp32" or native_bf16()]
-        for arch, utd, prioritized, precision in runs:
+        runs = [("simple", 1.0, True, "fp32", None), ("simple", 0.1, True, "fp32", None),
+                ("simple", 1.0, False, "fp32", None)] + [
+            ("dmap", utd, True, p, conv) for utd in (1.0, 0.25) for p, conv in
+            (("fp32", "conv1d"), ("fp32", "banded"), ("bf16", "conv1d")) if p == "fp32" or native_bf16()]
+        for run in runs:
+            arch, utd, prioritized, precision, conv = run
             cfg = TrainConfig.for_cell(Cell("hopper", arch, 0.1, 0), "quick", env_steps=steps,
                                        learning_starts=learning_starts, utd=utd, prioritized=prioritized,
-                                       log_every=steps, checkpoint_every=10 * steps, precision=precision)
-            d = train(cfg, Path(tmp) / f"{arch}{utd}{prioritized}{precision}", device="cpu", threads=1,
-                      progress=False, log=lambda *_: None)
-            ours[arch, utd, prioritized, precision] = rate = steps / json.loads((d / "meta.json").read_text())["wall_s"]
-            versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32']:.2f}x fp32 (target >= 1.8x)"
-                      if precision == "bf16" else "")
-            lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {precision} {rate:6.0f} env steps/s "
-                         f"({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
+                                       log_every=steps, checkpoint_every=10 * steps, precision=precision, conv=conv)
+            d = train(cfg, Path(tmp) / "-".join(map(str, run)), device="cpu", threads=1, progress=False,
+                      log=lambda *_: None)
+            ours[run] = rate = steps / json.loads((d / "meta.json").read_text())["wall_s"]
+            target = {"bf16": 1.8, "banded": 1.25}.get("bf16" if precision == "bf16" else conv)
+            versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32', 'conv1d']:.2f}x the fp32 Conv1d "
+                      f"(target >= {target}x)" if target else "")
+            lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {precision} {conv or '':6s} {rate:6.0f} env "
+                         f"steps/s ({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
                          f"{cfg.num_envs} env workers, updates from step {learning_starts}){versus}")
     try:
         from stable_baselines3 import SAC as SB3SAC
@@ -4167,9 +4234,10 @@ def bench_train(steps=3000, learning_starts=1000):
         with _quiet_stdout():
             model.learn(total_timesteps=steps)
         rate = steps / (time.perf_counter() - t0)
-        versus = f"ours/SB3 = {ours['simple', utd, True, 'fp32'] / rate:.2f}x"
+        versus = f"ours/SB3 = {ours['simple', utd, True, 'fp32', None] / rate:.2f}x"
         if utd == 1.0:
-            versus += f" (aim >= 1.5x), with uniform replay like SB3's {ours['simple', utd, False, 'fp32'] / rate:.2f}x"
+            versus += (f" (aim >= 1.5x), with uniform replay like SB3's "
+                       f"{ours['simple', utd, False, 'fp32', None] / rate:.2f}x")
         lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
     # At UTD 1 the update is most of a step, so its ratio roughly bounds the whole run's ratio.
     sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20

@@ -433,12 +433,13 @@ def test_released_attention_is_the_authors_computation():
     assert not torch.allclose(formula.attention(obs["history"])[1], E)
 
 
-def test_banded_gemms_equal_conv1d_in_fp32_forward_and_gradients():
+@pytest.mark.parametrize("c_in", [1, dmap.CONV_FILTERS])        # DMAP's one-channel rows, TCN's 32 channels
+def test_banded_gemms_equal_conv1d_in_fp32_forward_and_gradients(c_in):
     torch.manual_seed(0)
-    conv = dmap.TemporalConv(1, banded=True)
-    x = torch.randn(64, 1, dmap.T, requires_grad=True)
+    conv = dmap.TemporalConv(c_in)
+    x = torch.randn(64, c_in, dmap.T, requires_grad=True)
     outs, grads = [], []
-    for fn in (conv.net, conv.as_gemms):
+    for fn in (conv, lambda x: conv(x, banded=True)):
         conv.zero_grad()
         x.grad = None
         y = fn(x)
@@ -447,7 +448,7 @@ def test_banded_gemms_equal_conv1d_in_fp32_forward_and_gradients():
         grads.append([x.grad.clone()] + [p.grad.clone() for p in conv.parameters()])
     torch.testing.assert_close(outs[1], outs[0], atol=1e-6, rtol=1e-6)
     for a, b in zip(*grads):
-        torch.testing.assert_close(b, a, atol=1e-5, rtol=1e-6)
+        torch.testing.assert_close(b, a, atol=1e-6, rtol=1e-6)
     assert not any(k.startswith("band") for k in conv.state_dict())   # checkpoints hold the Conv1d weights
 
 
@@ -958,6 +959,36 @@ def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_pat
     assert [smoke_cfg(arch=a).precision for a in ("oracle", "tcn", "dmap")] == \
         ["fp32", "bf16", "bf16"]                                    # bf16 only where the bench measured a gain
     assert smoke_cfg(arch="dmap", batch_size=32).precision == "fp32"   # bf16 would not apply to its batches
+
+
+def test_conv_is_part_of_the_cell_chosen_by_the_cpu_and_honoured_by_every_path(tmp_path, monkeypatch):
+    monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
+    assert [dmap.default_conv(a) for a in ("tcn", "rma", "dmap")] == ["conv1d", "conv1d", "banded"]
+    assert dmap.default_conv("dmap", "cuda") == "conv1d" and "conv" not in smoke_cfg().as_dict()
+    cfg = smoke_cfg(arch="dmap")
+    lines = []
+    d = dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert "fp32 conv banded" in lines[0] and json.loads((d / "config.json").read_text())["conv"] == "banded"
+    actor, _ = dmap.load_policy(d)
+    assert actor.conv_impl == "banded"                                   # evaluation runs what trained
+    with pytest.raises(dmap.DmapError, match=r"conv: stored 'banded' != asked 'conv1d'"):
+        dmap.train(smoke_cfg(arch="dmap", conv="conv1d"), tmp_path, progress=False, log=lambda *_: None)
+    monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": True)
+    assert smoke_cfg(arch="dmap").conv == "conv1d"                     # where bf16 is native: unchanged
+    assert dmap.Artifacts(tmp_path).trained(cfg.cell, "smoke") == d     # a result of its profile anywhere
+    assert dmap.net_options({"arch": "dmap"})["conv"] == "conv1d"       # cells from before the key
+    with pytest.raises(dmap.DmapError, match="conv applies to tcn, rma, dmap only"):
+        smoke_cfg(conv="banded")
+    # the same weights: banded from BANDED_MIN_BATCH samples (update, eval), Conv1d below (acting)
+    nets = {conv: dmap.build_nets("dmap", "hopper", conv=conv)[0] for conv in dmap.CONVS}
+    for net in nets.values():
+        net.load_state_dict(actor.state_dict())
+    for b, tol in ((dmap.BANDED_MIN_BATCH, 1e-6), (2, 0)):
+        obs = obs_batch("hopper", b=b)
+        with torch.no_grad():
+            means = [nets[conv](obs)[0] for conv in dmap.CONVS]
+        torch.testing.assert_close(means[1], means[0], atol=tol, rtol=tol)
+        assert torch.equal(*means) == (b < dmap.BANDED_MIN_BATCH)     # each path ran what it says
 
 
 def test_threads_default_to_one_per_process():
