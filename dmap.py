@@ -3031,7 +3031,8 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
     if label in PAIR_TABLES:
         archs, caption = PAIR_TABLES[label]
         header = ["σ"] + [f"{ENV_LABELS[e]} {ARCH_LABELS[a]}" for e in envs for a in archs]
-        rows, tests = [], []
+        rows, tests, verdicts = [], [], []
+        marks = paper_marks() if compare_paper else {}
         for sigma in sigmas:
             row = [(f"σ = {sigma}", False)]
             for e in envs:
@@ -3042,8 +3043,11 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
                 if n:
                     tests.append(f"{ENV_LABELS[e]} σ = {sigma}: {ARCH_LABELS[archs[1]]} − {ARCH_LABELS[archs[0]]} = "
                                  f"{diff:+.0f} per body, p = {p:.2g} ({n} seed(s) paired)")
+                if (label, e, sigma) in marks:
+                    verdicts.append(verdict(archs, marks[label, e, sigma], diff, p, n) | {"env": e, "sigma": sigma})
             rows.append(row)
-        return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows, "tests": tests}
+        table = {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows, "tests": tests}
+        return table | ({"verdicts": verdicts, "near_paper": near_paper(rows)} if compare_paper else {})
     train_sigma, caption = GRID_TABLES[label]
     header = ["Env σ"] + [ARCH_LABELS[a] for a in ALL_ARCH_ORDER]
     rows = []
@@ -3052,7 +3056,61 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
             trained = sigma if train_sigma is None else train_sigma
             rows.append([(f"{ENV_LABELS[e]} σ={sigma}", False)] + [
                 (cell(e, a, trained, sigma), False) for a in ALL_ARCH_ORDER])
-    return {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
+    table = {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
+    return table | ({"near_paper": near_paper(rows)} if compare_paper else {})
+
+
+# --- Ours against the paper's verdicts --------------------------------------------------------
+NEAR_PAPER = 0.10   # a cell "near the paper's": its mean within 10 % of the paper's mean
+
+
+def verdict(archs, paper_mark, diff, p, n):
+    """One two-arch comparison against the paper's bold mark: {"paper", "ours": the arch a paired
+    t-test finds better at p < P_BOLD, or None for no difference; "agreement": agree, disagree or
+    untested (no paired cells); "diff", "p", "n"}."""
+    ours = (archs[int(diff > 0)] if p < P_BOLD else None) if n else None
+    agreement = "untested" if not n else "agree" if ours == paper_mark else "disagree"
+    return {"paper": paper_mark, "ours": ours, "agreement": agreement, "diff": diff, "p": p, "n": n,
+            "archs": archs}
+
+
+def verdict_text(v):
+    """"Hopper σ = 0.3: paper TCN > DMAP; ours TCN > DMAP (p = 2.3e-09, 3 seeds): agree"."""
+    def mark(winner):
+        if winner is None:
+            return "no difference"
+        loser = next(a for a in v["archs"] if a != winner)
+        return f"{ARCH_LABELS[winner]} > {ARCH_LABELS[loser]}"
+    ours = f"ours {mark(v['ours'])} (p = {v['p']:.2g}, {v['n']} seed(s))" if v["n"] else "ours untested (no cells)"
+    return f"{ENV_LABELS[v['env']]} σ = {v['sigma']}: paper {mark(v['paper'])}; {ours}: {v['agreement']}"
+
+
+def near_paper(rows):
+    """(cells within NEAR_PAPER of the paper's mean, cells that have both a result and a paper value)."""
+    pairs = [(c["mean"], c["paper"][0]) for _, *cells in rows for c, _ in cells
+             if c["mean"] is not None and c["paper"] is not None]
+    return sum(abs(ours - paper) <= NEAR_PAPER * abs(paper) for ours, paper in pairs), len(pairs)
+
+
+def verdict_summary(tables):
+    """"paper verdicts: k of n tested agree; m untested" over every table's verdicts."""
+    vs = [v for t in tables for v in t.get("verdicts", [])]
+    tested = [v for v in vs if v["agreement"] != "untested"]
+    agree = sum(v["agreement"] == "agree" for v in tested)
+    return f"paper verdicts: {agree} of {len(tested)} tested agree; {len(vs) - len(tested)} untested"
+
+
+def comparison_lines(table):
+    """The lines under a table that compare it with the paper (--compare-paper): the verdicts of a
+    two-arch table, then how many cells lie near the paper's means."""
+    lines = []
+    if table.get("verdicts"):
+        lines += ["", f"The paper's verdicts (its bold marks, p < {P_BOLD:g}) against ours:"]
+        lines += [f"- {verdict_text(v)}" for v in table["verdicts"]]
+    if "near_paper" in table:
+        k, n = table["near_paper"]
+        lines += ["", f"Within ±{NEAR_PAPER:.0%} of the paper's mean: {k} of {n} cells with results."]
+    return lines
 
 
 CSV_QUANTITIES = ("mean", "SEM", "median speed (m/s)", "seeds", "paper mean", "paper SEM")
@@ -3087,7 +3145,7 @@ def render_table(table, fmt):
         lines += ["| " + " | ".join(md(*c) for c in row) + " |" for row in rows]
         if table.get("tests"):
             lines += ["", PAIRED_TEST_LINE] + [f"- {t}" for t in table["tests"]]
-        return "\n".join(lines) + "\n"
+        return "\n".join(lines + comparison_lines(table)) + "\n"
     if fmt == "tex":
         def tex(c, bold):
             text = tex_text(c) if isinstance(c, str) else cell_text(c, "tex")
@@ -3099,6 +3157,7 @@ def render_table(table, fmt):
         lines += ["  " + " & ".join(tex(*c) for c in row) + r" \\" for row in rows]
         lines += [r"  \bottomrule", r"  \end{tabular}"]
         lines += [f"  % {t}" for t in ([PAIRED_TEST_LINE] + table["tests"] if table.get("tests") else [])]
+        lines += [f"  % {t}" for t in comparison_lines(table) if t]
         lines += [r"\end{table}"]
         return "\n".join(lines) + "\n"
     if fmt == "csv":
@@ -3112,6 +3171,11 @@ def render_table(table, fmt):
                             + [";".join(h for h, (_, bold) in zip(header[1:], cells) if bold)])
         for t in table.get("tests", []):          # one line per comparison, below the table
             writer.writerow([PAIRED_TEST_LINE, t])
+        for v in table.get("verdicts", []):       # the paper's verdict and ours, one row each
+            writer.writerow(["paper verdict", v["env"], v["sigma"], v["paper"] or "none", v["ours"] or "none",
+                             "" if not v["n"] else f"{v['p']:.3g}", v["n"], v["agreement"]])
+        if "near_paper" in table:
+            writer.writerow([f"within {NEAR_PAPER:.0%} of the paper's mean", *table["near_paper"]])
         return buf.getvalue()
     raise DmapError(f"unknown format {fmt!r}: choose from {', '.join(FORMATS)}")
 
@@ -3815,6 +3879,8 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
                         raise
                     unwritable = e.strerror or str(e)
         click.echo("\n" + render_table(table, "md"))
+    if compare_paper:
+        click.echo("\n" + verdict_summary(report.tables.values()))
     if report.missing and not train_missing:
         click.echo(f"{len(report.missing)} cells are missing (shown as {MISSING}), about {report.missing_cpu_h:.1f} "
                    "CPU-hours. To fill them: python dmap.py reproduce --train --jobs N (same options)")
@@ -3982,6 +4048,35 @@ hopper       0.5 0.3    961±18    1102±8    675±19   1161±14   1070±16   10
 hopper       0.5 0.5    730±21    953±15    482±20   1017±18    919±18    863±19
 hopper       0.5 0.7    428±21    591±23    342±19    643±25    558±22    576±22
 """
+
+
+# The paper's bold marks in its four two-arch tables (tab:oracle_adapt, tab:dmap_ablation,
+# tab:simple_oracle, tab:tcn_dmap_iid): the arch a paired t-test found better at p < 0.001, or
+# "-" for no significant difference. One row per (table, sigma), IID; columns in ENV_NAMES order.
+PAPER_MARKS = """
+tab:oracle_adapt  0.1  -       -       -       -
+tab:oracle_adapt  0.3  -       oracle  oracle  -
+tab:oracle_adapt  0.5  -       oracle  oracle  oracle
+tab:dmap_ablation 0.1  dmap    dmap    dmap    dmap
+tab:dmap_ablation 0.3  dmap    dmap    dmap    dmap
+tab:dmap_ablation 0.5  dmap    dmap    dmap    dmap
+tab:simple_oracle 0.1  -       oracle  simple  -
+tab:simple_oracle 0.3  oracle  oracle  oracle  oracle
+tab:simple_oracle 0.5  oracle  oracle  oracle  oracle
+tab:tcn_dmap_iid  0.1  dmap    -       dmap    dmap
+tab:tcn_dmap_iid  0.3  dmap    -       dmap    tcn
+tab:tcn_dmap_iid  0.5  dmap    dmap    dmap    tcn
+"""
+
+
+def paper_marks():
+    """{(table label, env, sigma): the arch the paper marks better, or None}."""
+    out = {}
+    for line in PAPER_MARKS.strip().splitlines():
+        label, sigma, *marks = line.split()
+        for env_name, mark in zip(ENV_NAMES, marks, strict=True):
+            out[label, env_name, float(sigma)] = None if mark == "-" else mark
+    return out
 
 
 def paper_results():

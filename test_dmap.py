@@ -1272,6 +1272,37 @@ def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
     assert "(paper 1368 ± 20)" in dmap.cell_text(compared["rows"][0][1][0])   # the paper's Hopper TCN at sigma 0.3
 
 
+def test_the_typed_in_marks_are_the_papers():
+    marks, paper = dmap.paper_marks(), dmap.paper_results()
+    assert len(marks) == 4 * 3 * 4
+    assert marks["tab:tcn_dmap_iid", "hopper", 0.3] == "tcn" and marks["tab:tcn_dmap_iid", "ant", 0.3] == "dmap"
+    assert marks["tab:tcn_dmap_iid", "half_cheetah", 0.3] is None and marks["tab:simple_oracle", "walker", 0.1] == "simple"
+    assert [marks["tab:oracle_adapt", e, 0.3] for e in dmap.ENV_NAMES] == [None, "oracle", "oracle", None]
+    for (label, e, sigma), mark in marks.items():    # a marked arm has the larger printed mean
+        means = {a: paper[e, sigma, sigma, a][0] for a in dmap.PAIR_TABLES[label][0]}
+        assert mark is None or means[mark] == max(means.values())
+
+
+def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
+    _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 12.0, "simple": 0.0, "oracle": 12.0})
+    tcn = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper", "ant"], [0.3], [0, 1], "smoke", compare_paper=True)
+    simple = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
+    # the paper marks TCN > DMAP on Hopper 0.3: ours DMAP > TCN disagrees; no Ant cells: untested
+    assert [v["agreement"] for v in tcn["verdicts"]] == ["disagree", "untested"]
+    assert [(v["ours"], v["agreement"]) for v in simple["verdicts"]] == [("oracle", "agree")]   # paper: Oracle
+    md = dmap.render_table(tcn, "md")
+    assert "- Hopper σ = 0.3: paper TCN > DMAP; ours DMAP > TCN (p = 1.3e-09, 2 seed(s)): disagree" in md
+    assert "- Ant σ = 0.3: paper DMAP > TCN; ours untested (no cells): untested" in md
+    assert "Within ±10% of the paper's mean: 0 of 2 cells with results." in md
+    assert dmap.verdict_summary([tcn, simple]) == "paper verdicts: 1 of 2 tested agree; 1 untested"
+    rows = list(csv_module.reader(io.StringIO(dmap.render_table(tcn, "csv"))))
+    assert rows[-3][:5] == ["paper verdict", "hopper", "0.3", "tcn", "dmap"] and rows[-3][-1] == "disagree"
+    assert rows[-2][-1] == "untested" and rows[-1] == ["within 10% of the paper's mean", "0", "2"]
+    assert "  % - Ant σ = 0.3: paper DMAP > TCN; ours untested (no cells): untested" in dmap.render_table(tcn, "tex")
+    plain = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    assert "verdicts" not in plain and "paper" not in dmap.render_table(plain, "md")
+
+
 def test_only_evals_of_the_policy_now_in_a_cell_and_of_the_profiles_config_count(tmp_path):
     cell, artifacts = dmap.Cell("hopper", "simple", 0.3, 0), dmap.Artifacts(tmp_path)
     _write_eval(tmp_path, cell, 0.3, returns=[900.0] * 100)
