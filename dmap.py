@@ -1908,18 +1908,30 @@ def load_policy(d):
 EVAL_FIELDS = ("returns", "lengths", "distances", "speeds")   # per test body
 
 
+def results_checksum(data):
+    """sha256 over an eval file's per-body lists, stored in it as results_sha256: a number edited
+    by hand, or a file cut short, no longer matches."""
+    lists = {k: data[k] for k in EVAL_FIELDS if k in data}
+    return hashlib.sha256(json.dumps(lists, sort_keys=True).encode()).hexdigest()
+
+
 def load_eval(path, cell, test_sigma, field="returns"):
     """(per-body values of `field`, the checksum of the policy evaluated) of one eval file of
     `cell`; the values are None for a field the file lacks (speeds before they were kept). A
-    DmapError says why a file cannot be used: corrupt, another cell's or test set's, lists of
-    unequal lengths, or a value that is not finite (`eval` and `reproduce` evaluate it again)."""
+    DmapError says why a file cannot be used: corrupt, numbers that fail their checksum, another
+    cell's or test set's, lists of unequal lengths, or a value that is not finite (`eval` and
+    `reproduce` evaluate it again)."""
     try:
         data = json.loads(Path(path).read_text())
         lists = {k: np.asarray(data[k], dtype=np.float64) for k in EVAL_FIELDS if k in data}
         stored, policy = data["testset_sha256"], data["policy_sha256"]
         whose = (data["env"], data["arch"], data["train_sigma"], data["seed"], data["test_sigma"])
+        checked = data.get("results_sha256") == results_checksum(data)
     except (ValueError, KeyError, TypeError) as e:
         raise DmapError(f"{path} is corrupt ({type(e).__name__}: {e})") from None
+    if not checked:
+        raise DmapError(f"{path}: its per-body numbers fail their checksum (results_sha256: edited, "
+                        "or written before eval files carried one)")
     if whose != (cell.env, cell.arch, cell.sigma, cell.seed, test_sigma):
         raise DmapError(f"{path} is the eval of {'/'.join(map(str, whose[:4]))} on σ {whose[4]}, not of "
                         f"{cell.label} on σ {test_sigma}")
@@ -2615,13 +2627,12 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
             results = _map_chunks(_eval_chunk, chunks, jobs)
         out = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
         returns = out["returns"]
-        write_atomic(path, json.dumps({"env": env_name, "arch": arch, "train_sigma": cell.sigma, "seed": cell.seed,
-                                       "test_sigma": test_sigma, "testset_sha256": sha,
-                                       "profile": meta["profile"], "policy_sha256": meta["policy_sha256"],
-                                       "deterministic": True, "evaluated_at": code, "machine": machine(),
-                                       "returns": returns.round(6).tolist(), "lengths": out["lengths"].tolist(),
-                                       "distances": out["distances"].round(6).tolist(),
-                                       "speeds": out["speeds"].round(6).tolist()}) + "\n")
+        data = {"env": env_name, "arch": arch, "train_sigma": cell.sigma, "seed": cell.seed,
+                "test_sigma": test_sigma, "testset_sha256": sha, "profile": meta["profile"],
+                "policy_sha256": meta["policy_sha256"], "deterministic": True, "evaluated_at": code,
+                "machine": machine(), "returns": returns.round(6).tolist(), "lengths": out["lengths"].tolist(),
+                "distances": out["distances"].round(6).tolist(), "speeds": out["speeds"].round(6).tolist()}
+        write_atomic(path, json.dumps(data | {"results_sha256": results_checksum(data)}) + "\n")
         log(f"{path}: mean return {returns.mean():.1f}, median speed {np.median(out['speeds']):.2f} m/s "
             f"over {len(returns)} bodies")
         written.append(path)
@@ -2651,21 +2662,25 @@ def _stopped_by_signals(what):
             signal.signal(s, h)
 
 
-def _map_chunks(fn, chunks, jobs):
-    """fn over the chunks, in `jobs` eval workers; a stop kills the workers (their chunks are
-    thrown away: an eval file is written whole or not at all)."""
+def _imap_chunks(fn, chunks, jobs):
+    """fn over the chunks, in order, as each result comes, in `jobs` eval workers; a stop kills
+    the workers (their chunks are thrown away: an eval file is written whole or not at all)."""
     if jobs == 1 or len(chunks) == 1:
-        return [fn(c) for c in chunks]
+        yield from map(fn, chunks)
+        return
     pool = _process_pool(min(jobs, len(chunks)), initializer=_die_with_parent)
     try:
-        results = list(pool.map(fn, chunks))
+        yield from pool.map(fn, chunks)
     except BaseException:
         for p in list(pool._processes.values()):
             p.kill()
         pool.shutdown(wait=False, cancel_futures=True)
         raise
     pool.shutdown()
-    return results
+
+
+def _map_chunks(fn, chunks, jobs):
+    return list(_imap_chunks(fn, chunks, jobs))
 
 
 def mean_sem(per_seed):
@@ -2685,6 +2700,75 @@ def paired_test(per_seed_a, per_seed_b):
     b = np.mean([per_seed_b[s] for s in seeds], axis=0)
     p = float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
     return float(np.mean(b - a)), p, len(seeds)
+
+
+# --- verify: a reviewer's check of the cached cells --------------------------------------------
+VERIFY_BODIES = 5   # bodies re-evaluated per eval file: the committed Hopper grid in minutes
+EVAL_NAME = re.compile(r"eval_sigma([0-9.]+)(?:_bodies(\d+))?\.json")
+
+
+def verify_integrity(root):
+    """Every checksum chain under root: the test sets; each cell's policy.pt against its
+    meta.json (and an RMA cell's Oracle); each eval file against its cell, its test set, its own
+    numbers (results_sha256) and the policy now in the cell. Returns (problems: one line each,
+    naming the file; the full eval files that passed, as (cell, test sigma, path))."""
+    problems, passed = {}, []
+    for env_name in ENV_NAMES:
+        for sigma in SIGMAS_TEST:
+            try:
+                load_testset(env_name, sigma)
+            except DmapError as e:   # an eval file on it fails with the same line: kept once
+                problems[str(e)] = None
+    artifacts = Artifacts(root)
+    for d in sorted(p for p in Path(root).glob("*/*/sigma*/seed*") if p.is_dir()):
+        try:
+            cell = Artifacts.cell_at(d)
+            meta = artifacts.intact(cell)[0] if (artifacts.dir(cell.source) / "meta.json").exists() else None
+        except (OSError, DmapError) as e:
+            problems[str(e)] = None
+            continue
+        for path in sorted(d.glob("eval_sigma*.json")):
+            match = EVAL_NAME.fullmatch(path.name)
+            try:
+                if match is None:
+                    raise DmapError(f"{path}: not an eval file name (eval_sigma<σ>[_bodies<n>].json)")
+                test_sigma = float(match.group(1))
+                _, policy = load_eval(path, cell, test_sigma)
+                if meta is None or policy != meta["policy_sha256"]:
+                    raise DmapError(f"{path} is the eval of another policy than the one in "
+                                    f"{artifacts.dir(cell.source)} (retrain or re-evaluate the cell)")
+            except DmapError as e:
+                problems[str(e)] = None
+                continue
+            if match.group(2) is None:
+                passed.append((cell, test_sigma, path))
+    return list(problems), passed
+
+
+def _reevaluate(args):
+    """Worker of verify: one eval file's first n bodies evaluated again, against the stored ones.
+    (ok, line): bit for bit on the CPU that wrote it; elsewhere a one-sample t-test on the
+    per-body return differences, consistent unless p < P_BOLD."""
+    from scipy.stats import ttest_1samp
+    root, cell, test_sigma, path, n = args
+    torch.set_num_threads(1)
+    stored = json.loads(Path(path).read_text())
+    actor, _ = load_policy(Artifacts(root).dir(cell.source))
+    bodies = load_testset(cell.env, test_sigma)[0][:n]
+    out = evaluate_bodies(actor, cell.env, bodies, range(len(bodies)), ablate=cell.arch == "dmap-ne")
+    returns, old = np.round(out["returns"], 6), np.asarray(stored["returns"][:len(bodies)])
+    name = f"{cell.label} σ {test_sigma}"
+    if stored.get("machine") == machine():
+        same = returns.tolist() == old.tolist() and out["lengths"].tolist() == stored["lengths"][:len(bodies)]
+        return same, f"{name}: {len(bodies)} bodies " + (
+            "bit-identical on the CPU that wrote them" if same else f"differ on the CPU that wrote them ({path})")
+    diff = returns - old
+    p = 1.0 if not diff.any() else float(ttest_1samp(diff, 0.0).pvalue) if len(diff) > 1 else float("nan")
+    ok = not p < P_BOLD
+    sem = diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
+    written_on = (stored.get("machine") or {}).get("cpu_model", "a CPU not recorded")
+    return ok, (f"{name}: written on {written_on}, re-evaluated here: mean difference {diff.mean():+.1f} ± "
+                f"{sem:.1f} over {len(bodies)} bodies, p = {p:.2g}: " + ("consistent" if ok else f"inconsistent ({path})"))
 
 
 # =============================================================================================
@@ -3825,6 +3909,48 @@ def ablate(**kw):
     Example: python dmap.py ablate --env hopper --sigma 0.3 --seed 0
     """
     _evaluate(arch="dmap-ne", **kw)
+
+
+@cli.command()
+@click.option("--bodies", "n_bodies", type=click.IntRange(0, TESTSET_SIZE), default=VERIFY_BODIES,
+              show_default=True, help="Test bodies re-evaluated per eval file (0: the checksums only).")
+@click.option("--jobs", type=int, default=lambda: os.cpu_count() or 1, show_default="the CPU count",
+              help="Eval files re-evaluated in parallel.")
+@ARTIFACTS_OPTION
+def verify(n_bodies, jobs, artifacts):
+    """Check the cached results: every checksum chain, then a few bodies of each eval file again.
+
+    Checksums: the test sets; policy.pt against meta.json; each eval file against its cell, its
+    test set, the policy in the cell and its own numbers (results_sha256). Then the first
+    --bodies test bodies of every eval file are evaluated again and compared with the stored
+    returns. On the CPU model that wrote the file (its `machine` field) they must be equal bit
+    for bit. Another CPU rounds differently in MKL / oneDNN and a chaotic episode can diverge (a
+    Hopper that falls on one CPU hops on another), so there the rule is statistical: a
+    one-sample t-test on the per-body differences, consistent unless p < 0.001. Exit 1 on any
+    failure.
+
+    Example: python dmap.py verify --bodies 5
+    """
+    check_artifacts(artifacts)
+    check_positive("jobs", jobs)
+    t0 = time.perf_counter()
+    problems, files = verify_integrity(artifacts)
+    for line in problems:
+        click.echo(f"FAIL: {line}", err=True)
+    click.echo(f"checksums: {len(files)} eval files of {len({c for c, _, _ in files})} cells pass, "
+               f"{len(problems)} problems")
+    failed = len(problems)
+    if n_bodies:
+        tasks = [(artifacts, cell, test_sigma, path, n_bodies) for cell, test_sigma, path in files]
+        with _progress(True, len(tasks), "re-evaluating") as bar:
+            for ok, line in _imap_chunks(_reevaluate, tasks, jobs):
+                click.echo(line if ok else f"FAIL: {line}", err=not ok)
+                failed += not ok
+                if bar is not None:
+                    bar.update(1)
+    click.echo(f"verify: {failed} failure(s), {time.perf_counter() - t0:.0f} s")
+    if failed:
+        raise DmapError(f"verify found {failed} failure(s) (lines starting FAIL above)")
 
 
 @cli.command()

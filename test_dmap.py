@@ -1217,10 +1217,11 @@ def _stand_in_cell(root, cell, profile="smoke", **overrides):
 def _write_eval(root, cell, test_sigma, profile="smoke", **fields):
     """An eval file of `cell` on test_sigma, of its stand-in policy."""
     sha = _stand_in_cell(root, cell, profile)
-    dmap.write_atomic(dmap.Artifacts(root).eval_path(cell, test_sigma), json.dumps(
-        {"env": cell.env, "arch": cell.arch, "train_sigma": cell.sigma, "seed": cell.seed, "test_sigma": test_sigma,
-         **fields, "testset_sha256": dmap.load_testset(cell.env, test_sigma)[1], "profile": profile,
-         "policy_sha256": sha}))
+    data = {"env": cell.env, "arch": cell.arch, "train_sigma": cell.sigma, "seed": cell.seed, "test_sigma": test_sigma,
+            **fields, "testset_sha256": dmap.load_testset(cell.env, test_sigma)[1], "profile": profile,
+            "policy_sha256": sha}
+    dmap.write_atomic(dmap.Artifacts(root).eval_path(cell, test_sigma),
+                      json.dumps({"results_sha256": dmap.results_checksum(data)} | data))
 
 
 def _fixture_results(root, arch_shifts, seeds=(0, 1), n=100):
@@ -1827,6 +1828,54 @@ def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_pa
                   "--artifacts", str(tmp_path))
     assert out.returncode == 0 and "[1/1] " + dmap.Cell(env_name, "simple", sigma, 0).label + ": done" in out.stdout
     assert {p: p.read_bytes() for p in before} == before
+
+
+def test_verify_passes_on_committed_cells_and_names_each_broken_file(tmp_path, monkeypatch):
+    cells = [COMMITTED.dir(dmap.Cell("hopper", "simple", 0.3, seed)) for seed in (0, 1)]
+    if not all((d / "meta.json").exists() for d in cells):
+        pytest.skip("the committed Hopper Simple cells are not here")
+    for d in cells:
+        shutil.copytree(d, tmp_path / d.relative_to(COMMITTED.root))
+    out = run_cli("verify", "--bodies", "1", "--artifacts", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert "checksums: 8 eval files of 2 cells pass, 0 problems" in out.stdout and "consistent" in out.stdout
+    seed0, seed1 = (tmp_path / d.relative_to(COMMITTED.root) for d in cells)
+    edited = seed0 / "eval_sigma0.1.json"
+    good = edited.read_text()
+    edited.write_text(json.dumps(json.loads(good) | {"returns": [5000.0] * 100}) + "\n")
+    out = run_cli("verify", "--bodies", "0", "--artifacts", str(tmp_path))
+    fails = [line for line in out.stderr.splitlines() if line.startswith("FAIL")]
+    assert out.returncode == 1 and len(fails) == 1 and str(edited) in fails[0] and "checksum" in fails[0]
+    assert not dmap.Artifacts(tmp_path).results(dmap.Cell("hopper", "simple", 0.3, 0), [0], 0.1)   # never counted
+    edited.write_text(good)
+    shutil.copy(seed1 / "policy.pt", seed0 / "policy.pt")                 # a swapped policy
+    out = run_cli("verify", "--bodies", "0", "--artifacts", str(tmp_path))
+    fails = [line for line in out.stderr.splitlines() if line.startswith("FAIL")]
+    assert out.returncode == 1 and len(fails) == 1 and str(seed0) in fails[0]
+    shutil.copy(cells[0] / "policy.pt", seed0 / "policy.pt")
+    shutil.copytree(dmap.TESTSET_DIR, tmp_path / "testsets")              # an edited test set
+    monkeypatch.setattr(dmap, "TESTSET_DIR", tmp_path / "testsets")
+    monkeypatch.setattr(dmap, "ROOT", tmp_path)
+    path = dmap.testset_path("hopper", 0.5)
+    path.write_text(path.read_text().replace('"bodies": [\n    [', '"bodies": [\n    [0.1', 1))
+    problems, passed = dmap.verify_integrity(tmp_path)
+    assert problems == ["test set testsets/hopper_sigma0.5.json was edited or is corrupt (checksum mismatch): "
+                        "restore it with `git checkout -- artifacts/testsets`"] and len(passed) == 6
+
+
+def test_verify_is_bit_for_bit_on_the_cpu_that_evaluated_and_statistical_elsewhere(tmp_path):
+    cell = dmap.Cell("hopper", "simple", 0.1, 0)
+    dmap.train(smoke_cfg(), tmp_path, progress=False, log=lambda *_: None)
+    path, = dmap.evaluate_cell(tmp_path, cell, test_sigmas=[0.1], n_bodies=2, log=lambda *_: None)
+    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, path, 2))
+    assert ok and "2 bodies bit-identical on the CPU that wrote them" in line
+    data = json.loads(path.read_text())
+    path.write_text(json.dumps(data | {"returns": [data["returns"][0] + 1e-3, data["returns"][1]]}))
+    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, path, 2))
+    assert not ok and "differ on the CPU that wrote them" in line
+    path.write_text(json.dumps(data | {"machine": {"cpu_model": "Another CPU", "torch_cpu_capability": "NONE"}}))
+    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, path, 2))
+    assert ok and "written on Another CPU, re-evaluated here: mean difference +0.0 ± 0.0 over 2 bodies" in line
 
 
 def test_dockerfile_runs_the_readmes_install_line():
