@@ -710,9 +710,15 @@ def make_env(env_name, sigma=0.1, history=True, max_episode_steps=MAX_EPISODE_ST
 
 
 # --- Fixed test sets ---------------------------------------------------------------------------
+# Two families: "ours", drawn once from TESTSET_ENTROPY (the default of every command), and
+# "paper", the authors' released test bodies (amathislab/dmap), read from their MJCF files by
+# `import-paper` and stored beside ours with their provenance.
+TESTSETS = ("ours", "paper")
 
-def testset_path(env_name, sigma):
-    return TESTSET_DIR / f"{env_name}_sigma{sigma}.json"
+
+def testset_path(env_name, sigma, testset="ours"):
+    folder = TESTSET_DIR if check_choice("test set", testset, TESTSETS) == "ours" else TESTSET_DIR / testset
+    return folder / f"{env_name}_sigma{sigma}.json"
 
 
 def _testset_checksum(env_name, sigma, names, bodies):
@@ -721,19 +727,24 @@ def _testset_checksum(env_name, sigma, names, bodies):
     return hashlib.sha256(content.encode()).hexdigest()
 
 
+def testset_text(env_name, sigma, bodies, provenance):
+    """A test set file: a header (provenance: {"generator": ...} or {"source": {...}}, then the
+    checksum), one body per line."""
+    names = MORPHOLOGY_NAMES[env_name]
+    lines = ",\n".join("    " + json.dumps(b) for b in bodies)
+    header = {"env": env_name, "sigma": sigma, "parameter_names": list(names), **provenance,
+              "sha256": _testset_checksum(env_name, sigma, names, bodies)}
+    return json.dumps(header, indent=2)[:-2] + ',\n  "bodies": [\n' + lines + "\n  ]\n}\n"
+
+
 def make_testset(env_name, sigma):
     """100 bodies from a stream keyed by (env, sigma) under TESTSET_ENTROPY (no training seed)."""
     key = (ENV_NAMES.index(env_name), SIGMAS_TEST.index(sigma))
     rng = np.random.default_rng(np.random.SeedSequence(TESTSET_ENTROPY, spawn_key=key))
     bodies = np.round(sample_morphology(env_name, sigma, rng, n=TESTSET_SIZE), 6).tolist()
-    names = MORPHOLOGY_NAMES[env_name]
-    lines = ",\n".join("    " + json.dumps(b) for b in bodies)
-    header = {"env": env_name, "sigma": sigma, "parameter_names": list(names),
-              "generator": f"numpy PCG64(SeedSequence({TESTSET_ENTROPY:#x}, spawn_key={key})), "
-                           "sample_morphology, rounded to 6 decimals",
-              "sha256": _testset_checksum(env_name, sigma, names, bodies)}
-    text = json.dumps(header, indent=2)[:-2] + ',\n  "bodies": [\n' + lines + "\n  ]\n}\n"
-    return text
+    return testset_text(env_name, sigma, bodies, {
+        "generator": f"numpy PCG64(SeedSequence({TESTSET_ENTROPY:#x}, spawn_key={key})), "
+                     "sample_morphology, rounded to 6 decimals"})
 
 
 def write_testsets(force=False):
@@ -748,9 +759,9 @@ def write_testsets(force=False):
     return list(paths.values())
 
 
-def load_testset(env_name, sigma):
+def load_testset(env_name, sigma, testset="ours"):
     """The (100, n_params) test bodies and their checksum; a missing or edited file is an error."""
-    path = testset_path(check_env_name(env_name), sigma)
+    path = testset_path(check_env_name(env_name), sigma, testset)
     if not path.exists():
         raise DmapError(f"test set {path.relative_to(ROOT)} is missing: restore it with "
                         f"`git checkout -- artifacts/testsets` (regenerating changes every result)")
@@ -1915,7 +1926,7 @@ def results_checksum(data):
     return hashlib.sha256(json.dumps(lists, sort_keys=True).encode()).hexdigest()
 
 
-def load_eval(path, cell, test_sigma, field="returns"):
+def load_eval(path, cell, test_sigma, field="returns", testset="ours"):
     """(per-body values of `field`, the checksum of the policy evaluated) of one eval file of
     `cell`; the values are None for a field the file lacks (speeds before they were kept). A
     DmapError says why a file cannot be used: corrupt, numbers that fail their checksum, another
@@ -1935,7 +1946,7 @@ def load_eval(path, cell, test_sigma, field="returns"):
     if whose != (cell.env, cell.arch, cell.sigma, cell.seed, test_sigma):
         raise DmapError(f"{path} is the eval of {'/'.join(map(str, whose[:4]))} on σ {whose[4]}, not of "
                         f"{cell.label} on σ {test_sigma}")
-    if stored != load_testset(cell.env, test_sigma)[1]:
+    if stored != load_testset(cell.env, test_sigma, testset)[1]:
         raise DmapError(f"{path} was evaluated on another test set (checksum mismatch)")
     if "returns" not in lists or len({v.shape for v in lists.values()}) != 1 or lists["returns"].ndim != 1:
         raise DmapError(f"{path} is corrupt (its per-body lists differ in length)")
@@ -1956,10 +1967,11 @@ class Artifacts:
     def dir(self, cell):
         return self.root / cell.env / cell.arch / f"sigma{cell.sigma}" / f"seed{cell.seed}"
 
-    def eval_path(self, cell, test_sigma, n_bodies=TESTSET_SIZE):
-        """The body count is part of an eval's identity: a quick look (--bodies 5) gets its own
-        file and never overwrites the full results."""
-        tail = "" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}"
+    def eval_path(self, cell, test_sigma, n_bodies=TESTSET_SIZE, testset="ours"):
+        """The body count and the test set are part of an eval's identity: a quick look (--bodies
+        5) or the paper's bodies get their own file and never overwrite our full results."""
+        tail = ("" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}") + \
+            ("" if check_choice("test set", testset, TESTSETS) == "ours" else f"_{testset}")
         return self.dir(cell) / f"eval_sigma{test_sigma}{tail}.json"
 
     @staticmethod
@@ -2084,28 +2096,29 @@ class Artifacts:
         a cell must be retrained for another config is status()'s question, not this one."""
         return None if self.meta(cell, profile) is None else self.dir(cell.source)
 
-    def results(self, cell, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None, field="returns"):
+    def results(self, cell, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None, field="returns",
+                testset="ours"):
         """{seed: per-body `field` (returns, speeds, ...)} of the given seeds of cell's (env, arch,
-        sigma) that were evaluated on the first n_bodies test bodies, from the policy now in the
-        cell (an eval of weights since retrained does not count), trained with `profile`'s config
-        when given: a table never mixes budgets."""
+        sigma) that were evaluated on the first n_bodies bodies of `testset`, from the policy now
+        in the cell (an eval of weights since retrained does not count), trained with `profile`'s
+        config when given: a table never mixes budgets."""
         found = {}
         for seed in seeds:
             c = dataclasses.replace(cell, seed=seed)
-            path = self.eval_path(c, test_sigma, n_bodies)
+            path = self.eval_path(c, test_sigma, n_bodies, testset)
             if path.exists() and (meta := self.meta(c, profile)) is not None:
                 with contextlib.suppress(DmapError):   # unusable: not evaluated (the grid evaluates it again)
-                    values, policy = load_eval(path, c, test_sigma, field)
+                    values, policy = load_eval(path, c, test_sigma, field, testset)
                     if values is not None and len(values) == n_bodies and policy == meta["policy_sha256"]:
                         found[seed] = values
         return found
 
-    def state(self, cell, profile, n_bodies):
+    def state(self, cell, profile, n_bodies, testset="ours"):
         """'evaluated', 'trained' (not evaluated on every test sigma), 'broken' (problem() says
         why) or 'missing'."""
         if self.problem(cell):
             return "broken"
-        if all(self.results(cell, [cell.seed], t, n_bodies, profile) for t in SIGMAS_TEST):
+        if all(self.results(cell, [cell.seed], t, n_bodies, profile, testset=testset) for t in SIGMAS_TEST):
             return "evaluated"
         return "trained" if self.trained(cell, profile) is not None else "missing"
 
@@ -2597,8 +2610,10 @@ def _eval_chunk(args):
     return evaluate_bodies(actor, env_name, bodies, indices, ablate)
 
 
-def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bodies=TESTSET_SIZE, log=print):
-    """Zero-shot eval of a trained cell on the fixed test sets -> eval_sigma<σ>.json (SPEC §6).
+def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bodies=TESTSET_SIZE, log=print,
+                  testset="ours"):
+    """Zero-shot eval of a trained cell on the fixed test sets -> eval_sigma<σ>.json (SPEC §6);
+    on the paper's bodies (testset "paper") -> eval_sigma<σ>_paper.json.
 
     dmap-ne reads the dmap cell's weights with every e_j zeroed; its files go to the dmap-ne cell.
     Already evaluated test sigmas are skipped (after their checksum is checked) unless force."""
@@ -2609,17 +2624,17 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
     meta = json.loads((source / "meta.json").read_text())
     written, code = [], code_version()
     for test_sigma in test_sigmas:
-        path = artifacts.eval_path(cell, test_sigma, n_bodies)
+        path = artifacts.eval_path(cell, test_sigma, n_bodies, testset)
         kept, policy = None, None
         if path.exists() and not force:
             try:
-                kept, policy = load_eval(path, cell, test_sigma, "speeds")
+                kept, policy = load_eval(path, cell, test_sigma, "speeds", testset)
             except DmapError as e:   # an eval is recomputed exactly from the same weights
                 log(f"{e}: evaluating it again")
         # redone: files from before speeds were kept, and those of weights since retrained
         if kept is not None and len(kept) == n_bodies and policy == meta["policy_sha256"]:
             continue
-        bodies, sha = load_testset(env_name, test_sigma)
+        bodies, sha = load_testset(env_name, test_sigma, testset)
         bodies = bodies[:n_bodies]
         chunks = [(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, min(i + EVAL_BATCH, len(bodies))),
                    arch == "dmap-ne") for i in range(0, len(bodies), EVAL_BATCH)]
@@ -2628,7 +2643,8 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
         out = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
         returns = out["returns"]
         data = {"env": env_name, "arch": arch, "train_sigma": cell.sigma, "seed": cell.seed,
-                "test_sigma": test_sigma, "testset_sha256": sha, "profile": meta["profile"],
+                "test_sigma": test_sigma, **({} if testset == "ours" else {"testset": testset}),
+                "testset_sha256": sha, "profile": meta["profile"],
                 "policy_sha256": meta["policy_sha256"], "deterministic": True, "evaluated_at": code,
                 "machine": machine(), "returns": returns.round(6).tolist(), "lengths": out["lengths"].tolist(),
                 "distances": out["distances"].round(6).tolist(), "speeds": out["speeds"].round(6).tolist()}
@@ -2704,14 +2720,14 @@ def paired_test(per_seed_a, per_seed_b):
 
 # --- verify: a reviewer's check of the cached cells --------------------------------------------
 VERIFY_BODIES = 5   # bodies re-evaluated per eval file: the committed Hopper grid in minutes
-EVAL_NAME = re.compile(r"eval_sigma([0-9.]+)(?:_bodies(\d+))?\.json")
+EVAL_NAME = re.compile(rf"eval_sigma([0-9.]+)(?:_bodies(\d+))?(?:_({'|'.join(TESTSETS)}))?\.json")
 
 
 def verify_integrity(root):
     """Every checksum chain under root: the test sets; each cell's policy.pt against its
     meta.json (and an RMA cell's Oracle); each eval file against its cell, its test set, its own
     numbers (results_sha256) and the policy now in the cell. Returns (problems: one line each,
-    naming the file; the full eval files that passed, as (cell, test sigma, path))."""
+    naming the file; the full eval files that passed, as (cell, test sigma, test set, path))."""
     problems, passed = {}, []
     for env_name in ENV_NAMES:
         for sigma in SIGMAS_TEST:
@@ -2731,9 +2747,9 @@ def verify_integrity(root):
             match = EVAL_NAME.fullmatch(path.name)
             try:
                 if match is None:
-                    raise DmapError(f"{path}: not an eval file name (eval_sigma<σ>[_bodies<n>].json)")
-                test_sigma = float(match.group(1))
-                _, policy = load_eval(path, cell, test_sigma)
+                    raise DmapError(f"{path}: not an eval file name (eval_sigma<σ>[_bodies<n>][_paper].json)")
+                test_sigma, testset = float(match.group(1)), match.group(3) or "ours"
+                _, policy = load_eval(path, cell, test_sigma, testset=testset)
                 if meta is None or policy != meta["policy_sha256"]:
                     raise DmapError(f"{path} is the eval of another policy than the one in "
                                     f"{artifacts.dir(cell.source)} (retrain or re-evaluate the cell)")
@@ -2741,7 +2757,7 @@ def verify_integrity(root):
                 problems[str(e)] = None
                 continue
             if match.group(2) is None:
-                passed.append((cell, test_sigma, path))
+                passed.append((cell, test_sigma, testset, path))
     return list(problems), passed
 
 
@@ -2750,14 +2766,14 @@ def _reevaluate(args):
     (ok, line): bit for bit on the CPU that wrote it; elsewhere a one-sample t-test on the
     per-body return differences, consistent unless p < P_BOLD."""
     from scipy.stats import ttest_1samp
-    root, cell, test_sigma, path, n = args
+    root, cell, test_sigma, testset, path, n = args
     torch.set_num_threads(1)
     stored = json.loads(Path(path).read_text())
     actor, _ = load_policy(Artifacts(root).dir(cell.source))
-    bodies = load_testset(cell.env, test_sigma)[0][:n]
+    bodies = load_testset(cell.env, test_sigma, testset)[0][:n]
     out = evaluate_bodies(actor, cell.env, bodies, range(len(bodies)), ablate=cell.arch == "dmap-ne")
     returns, old = np.round(out["returns"], 6), np.asarray(stored["returns"][:len(bodies)])
-    name = f"{cell.label} σ {test_sigma}"
+    name = f"{cell.label} σ {test_sigma}" + ("" if testset == "ours" else f" ({testset}'s bodies)")
     if stored.get("machine") == machine():
         same = returns.tolist() == old.tolist() and out["lengths"].tolist() == stored["lengths"][:len(bodies)]
         return same, f"{name}: {len(bodies)} bodies " + (
@@ -2816,12 +2832,12 @@ def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: F
     return len(cells) * eval_s + sum(_train_cpu_s(c, profile) for c in to_train if not trained(c))
 
 
-def fill_cell(root, cell, profile, n_bodies, train_missing=True, log=lambda *_: None):
-    """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it."""
+def fill_cell(root, cell, profile, n_bodies, train_missing=True, testset="ours", log=lambda *_: None):
+    """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it on `testset`."""
     source = cell.source
     if train_missing and Artifacts(root).trained(cell, profile) is None:   # a trained cell is evaluated as it is
         train(TrainConfig.for_cell(source, profile), root, device="cpu", threads=1, progress=False, log=log)
-    evaluate_cell(root, cell, n_bodies=n_bodies, log=log)
+    evaluate_cell(root, cell, n_bodies=n_bodies, log=log, testset=testset)
 
 
 def _fill_cell_task(args):
@@ -2990,7 +3006,7 @@ def _heartbeat(root, cells, profile, log, every):
 
 
 def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, executor="local",
-             cpus_per_cell=1):
+             cpus_per_cell=1, testset="ours"):
     """Fill the cells (train + eval, or eval only); {cell: error} of the ones that failed.
 
     executor "local": `jobs` processes here; "ray": one Ray task per cell (start_ray first).
@@ -3004,7 +3020,7 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
     with _stop_signals() as stop, _progress(True, total, "cells") as bar, \
             _heartbeat(root, cells, profile, log, PROGRESS_EVERY_S) as no_fork_while:
         for wave in waves:
-            tasks = [(root, c, profile, n_bodies, train_missing) for c in wave]
+            tasks = [(root, c, profile, n_bodies, train_missing, testset) for c in wave]
             outcomes = _ray_map(tasks, cpus_per_cell, stop) if executor == "ray" else \
                 _local_map(tasks, jobs, stop, no_fork_while)
             for task, error in outcomes:
@@ -3059,13 +3075,26 @@ TABLES = tuple(PAIR_TABLES) + tuple(GRID_TABLES)
 FORMATS = ("md", "tex", "csv")
 
 
-def _cell(results, n_seeds, paper=None, speeds=None):
+def _cell(results, n_seeds, paper=None, speeds=None, paper_bodies=None):
     """One table cell as numbers: mean ± SEM of the returns over (seed, body) episodes, the median
-    test-body speed (m/s), how many of the asked seeds it holds, and the paper's (mean, SEM); the
-    numbers are None where missing. Each format writes it with cell_text()."""
+    test-body speed (m/s), how many of the asked seeds it holds, the paper's (mean, SEM) and, on
+    the paper's own bodies (paper_bodies: its per-body returns), "vs_paper": ours against its
+    returns body by body (versus_paper); the numbers are None where missing. Each format writes
+    it with cell_text()."""
     mean, sem = mean_sem(results) if results else (None, None)
     speed = float(np.median(np.concatenate(list(speeds.values())))) if results and speeds else None
-    return {"mean": mean, "sem": sem, "speed": speed, "seeds": len(results), "of": n_seeds, "paper": paper}
+    vs_paper = versus_paper(results, paper_bodies) if results and paper_bodies else None
+    return {"mean": mean, "sem": sem, "speed": speed, "seeds": len(results), "of": n_seeds, "paper": paper,
+            "vs_paper": vs_paper}
+
+
+def versus_paper(ours, theirs):
+    """(mean per-body difference ours − paper, p of a paired t-test) on the same bodies, each
+    side's returns first averaged over its own seeds."""
+    from scipy.stats import ttest_rel
+    a = np.mean(list(ours.values()), axis=0)
+    b = np.mean(list(theirs.values()), axis=0)[:len(a)]
+    return float(np.mean(a - b)), float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
 
 
 def cell_text(c, fmt="md"):
@@ -3088,14 +3117,21 @@ def cell_text(c, fmt="md"):
             text += f", {round(c['speed'], 2) + 0.0:.2f}{thin}m/s" + (dagger if c["speed"] < STANDING_SPEED else "")
         if c["seeds"] != c["of"]:
             text += f" ({c['seeds']}/{c['of']} seeds)"
+    if c.get("vs_paper") is not None:
+        diff, p = c["vs_paper"]
+        minus = "$-$" if tex else "−"
+        return f"{text} (paper {pm(*c['paper'])}; ours {minus} paper {diff:+.0f} per body, p {p:.2g})"
     return text if c["paper"] is None else f"{text} (paper {pm(*c['paper'])})"
 
 
-def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False):
+def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False,
+                testset="ours"):
     """A table as {"label", "caption", "header", "rows"}; a row is its label, then (_cell(), bold)
-    pairs; pair tables add "tests", their paired t-tests in words."""
+    pairs; pair tables add "tests", their paired t-tests in words. On the paper's bodies
+    (testset "paper"), compare_paper also compares every cell with the paper body by body."""
     seeds = list(seeds)
     paper = paper_results() if compare_paper else {}
+    bodies = paper_returns() if compare_paper and testset == "paper" else {}
     budget = PROFILES[profile]
     updates = round((budget["env_steps"] - budget["learning_starts"]) * budget["utd"])
     caption_tail = (f" Profile `{profile}` ({budget['env_steps']:,} env steps and {updates:,} gradient updates per cell, "
@@ -3104,14 +3140,17 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
                     + (f"; bold: paired t-test p < {P_BOLD:g}. " if label in PAIR_TABLES else ". ")
                     + f"m/s: the median forward speed of the test bodies; {STANDING_MARK}: standing, a median "
                     f"below {STANDING_SPEED} m/s (a return near 900 over 1000 steps is a body that stands still)."
-                    + (" In parentheses: the paper's value." if compare_paper else ""))
+                    + (" Test bodies: the paper's own (the authors' release), where our bodies are "
+                       "built from their perturbation vectors." if testset == "paper" else "")
+                    + (" In parentheses: the paper's value" + (", and ours − the paper's per body, with the p of "
+                       "a paired t-test over the bodies." if bodies else ".") if compare_paper else ""))
 
-    def results(e, a, trained, tested):
-        return Artifacts(root).results(Cell(e, a, trained, 0), seeds, tested, n_bodies, profile)
+    def results(e, a, trained, tested, field="returns"):
+        return Artifacts(root).results(Cell(e, a, trained, 0), seeds, tested, n_bodies, profile, field, testset)
 
     def cell(e, a, trained, tested):
-        speeds = Artifacts(root).results(Cell(e, a, trained, 0), seeds, tested, n_bodies, profile, "speeds")
-        return _cell(results(e, a, trained, tested), len(seeds), paper.get((e, trained, tested, a)), speeds)
+        return _cell(results(e, a, trained, tested), len(seeds), paper.get((e, trained, tested, a)),
+                     results(e, a, trained, tested, "speeds"), bodies.get((e, a, trained, tested)))
     if label in PAIR_TABLES:
         archs, caption = PAIR_TABLES[label]
         header = ["σ"] + [f"{ENV_LABELS[e]} {ARCH_LABELS[a]}" for e in envs for a in archs]
@@ -3197,14 +3236,16 @@ def comparison_lines(table):
     return lines
 
 
-CSV_QUANTITIES = ("mean", "SEM", "median speed (m/s)", "seeds", "paper mean", "paper SEM")
+CSV_QUANTITIES = ("mean", "SEM", "median speed (m/s)", "seeds", "paper mean", "paper SEM",
+                  "ours - paper per body", "p vs paper")
 
 
 def _csv_values(c):
     """A cell's CSV_QUANTITIES; empty where missing."""
-    values = (c["mean"], c["sem"], c["speed"], c["seeds"], *(c["paper"] or (None, None)))
-    return ["" if v is None or not math.isfinite(v) else f"{v:.{digits}f}"
-            for v, digits in zip(values, (1, 1, 3, 0, 0, 0))]
+    values = (c["mean"], c["sem"], c["speed"], c["seeds"], *(c["paper"] or (None, None)),
+              *(c.get("vs_paper") or (None, None)))
+    return ["" if v is None or not math.isfinite(v) else f"{v:.{digits}}" if digits == "3g" else f"{v:.{digits}f}"
+            for v, digits in zip(values, (1, 1, 3, 0, 0, 0, 1, "3g"))]
 
 
 TEX_TEXT = {"±": r"$\pm$", "σ": r"$\sigma$", STANDING_MARK: r"$^{\dagger}$", "<": "$<$", ">": "$>$", MISSING: "---",
@@ -3281,13 +3322,14 @@ class GridReport:
 
 
 def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, train_missing=False, jobs=1,
-                   executor="local", address=None, cpus_per_cell=1, tables=TABLES, compare_paper=False, log=print):
+                   executor="local", address=None, cpus_per_cell=1, tables=TABLES, compare_paper=False, log=print,
+                   testset="ours"):
     """Every (env, arch, sigma, seed) cell: evaluate what is trained, train what is missing when
     train_missing, then build the tables from what is cached. Logs one line on the grid first."""
     check_positive("jobs", jobs)
     check_positive("cpus-per-cell", cpus_per_cell)
     cells = [Cell(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
-    before = {c: Artifacts(root).state(c, profile, n_bodies) for c in cells}
+    before = {c: Artifacts(root).state(c, profile, n_bodies, testset) for c in cells}
     counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing", "broken")}
     broken = {c: Artifacts(root).problem(c) for c in cells if before[c] == "broken"}
     missing = [c for c in cells if before[c] == "missing"]
@@ -3305,8 +3347,9 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
         start_ray(address)
         root = str(Path(root).resolve())   # the path every node sees
     failed = run_grid(root, todo, profile, n_bodies, jobs, train_missing, log=log, executor=executor,
-                      cpus_per_cell=cpus_per_cell) if todo else {}
-    built = {label: build_table(label, root, envs, sigmas, seeds, profile, n_bodies, compare_paper) for label in tables}
+                      cpus_per_cell=cpus_per_cell, testset=testset) if todo else {}
+    built = {label: build_table(label, root, envs, sigmas, seeds, profile, n_bodies, compare_paper, testset)
+             for label in tables}
     return GridReport(before, todo, failed, built, [c for c in missing if not train_missing], cpu_h, broken)
 
 
@@ -3798,6 +3841,9 @@ def check_artifacts(artifacts, hint=""):
 
 PROFILE_OPTION = click.option("--profile", type=click.Choice(tuple(PROFILES)), default=DEFAULT_PROFILE,
                               show_default=True)
+TESTSET_OPTION = click.option("--testset", type=click.Choice(TESTSETS), default="ours", show_default=True,
+                              help="Our own test bodies, or the paper's (the authors' released bodies; their "
+                                   "eval files are their own).")
 
 
 def _nonempty_artifacts(ctx, param, value):
@@ -3817,6 +3863,23 @@ ARTIFACTS_OPTION = click.option("--artifacts", type=click.Path(file_okay=False),
 def cli():
     """DMAP (NeurIPS 2022) and its baselines on morphology-perturbed PyBullet bodies."""
     init_process()
+
+
+@cli.command("import-paper")
+@click.option("--from", "repo_dir", required=True, type=click.Path(exists=True, file_okay=False),
+              help="A checkout of the authors' repository (amathislab/dmap).")
+@click.option("--commit", help="Its commit (default: read from its .git).")
+def import_paper(repo_dir, commit):
+    """Read the authors' test bodies and per-body returns into artifacts/ (the `paper` test set).
+
+    Example: git clone https://github.com/amathislab/dmap && python dmap.py import-paper --from dmap
+    """
+    if commit is None:
+        out = subprocess.run(["git", "-C", repo_dir, "rev-parse", "HEAD"], capture_output=True, text=True)
+        if out.returncode:
+            raise DmapError(f"{repo_dir} is not a git checkout: give its commit with --commit")
+        commit = out.stdout.strip()
+    import_authors(repo_dir, commit, log=click.echo)
 
 
 @cli.command()
@@ -3875,17 +3938,17 @@ def _eval_options(fn):
                          show_default=True, help="Evaluate the first N test bodies only."),
             click.option("--jobs", type=int, default=1, show_default=True, help="Worker processes."),
             click.option("--force", is_flag=True, help="Re-evaluate what is already evaluated."),
-            ARTIFACTS_OPTION]):
+            TESTSET_OPTION, ARTIFACTS_OPTION]):
         fn = option(fn)
     return fn
 
 
-def _evaluate(env_name, arch, sigma, seed, test_sigmas, n_bodies, jobs, force, artifacts):
+def _evaluate(env_name, arch, sigma, seed, test_sigmas, n_bodies, jobs, force, testset, artifacts):
     check_env_name(env_name)
     check_artifacts(artifacts)
     test_sigmas = _list(test_sigmas, float, SIGMAS_TEST, "test sigma")
     written = evaluate_cell(artifacts, Cell(env_name, arch, sigma, seed), test_sigmas, jobs, force, n_bodies,
-                            log=click.echo)
+                            log=click.echo, testset=testset)
     if not written:
         click.echo("already evaluated on every test sigma asked (--force re-evaluates)")
 
@@ -3937,11 +4000,11 @@ def verify(n_bodies, jobs, artifacts):
     problems, files = verify_integrity(artifacts)
     for line in problems:
         click.echo(f"FAIL: {line}", err=True)
-    click.echo(f"checksums: {len(files)} eval files of {len({c for c, _, _ in files})} cells pass, "
+    click.echo(f"checksums: {len(files)} eval files of {len({c for c, *_ in files})} cells pass, "
                f"{len(problems)} problems")
     failed = len(problems)
     if n_bodies:
-        tasks = [(artifacts, cell, test_sigma, path, n_bodies) for cell, test_sigma, path in files]
+        tasks = [(artifacts, *file, n_bodies) for file in files]
         with _progress(True, len(tasks), "re-evaluating") as bar:
             for ok, line in _imap_chunks(_reevaluate, tasks, jobs):
                 click.echo(line if ok else f"FAIL: {line}", err=not ok)
@@ -3969,11 +4032,14 @@ def verify(n_bodies, jobs, artifacts):
               show_default=True, help="Test bodies per test set (fewer: a quick look, its own cells).")
 @click.option("--format", "formats", default="md,tex,csv", show_default=True)
 @click.option("--tables", default=",".join(TABLES), show_default=True)
-@click.option("--compare-paper", is_flag=True, help="Print the paper's mean ± SEM beside each cell.")
-@click.option("--out", type=click.Path(file_okay=False), help="Where the table files go. Default: <artifacts>/tables.")
+@click.option("--compare-paper", is_flag=True, help="Print the paper's mean ± SEM beside each cell and its verdicts "
+              "under the two-arch tables (with --testset paper: ours against its returns body by body).")
+@click.option("--out", type=click.Path(file_okay=False), help="Where the table files go. Default: <artifacts>/tables "
+              "(<artifacts>/tables/paper with --testset paper).")
+@TESTSET_OPTION
 @ARTIFACTS_OPTION
 def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor, address, cpus_per_cell,
-              n_bodies, formats, tables, compare_paper, out, artifacts):
+              n_bodies, formats, tables, compare_paper, out, testset, artifacts):
     """Rebuild every paper table from the cached cells; --train fills the missing ones first.
 
     Example: python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2 --train --jobs 2
@@ -3992,9 +4058,9 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
     if not train_missing:
         check_artifacts(artifacts, " (or add --train to create it and train into it)")
     report = reproduce_grid(artifacts, envs, archs, sigmas, seeds, profile, n_bodies, train_missing, jobs, executor,
-                            address, cpus_per_cell, labels, compare_paper, log=click.echo)
+                            address, cpus_per_cell, labels, compare_paper, log=click.echo, testset=testset)
     out_given, unwritable = out is not None, None
-    out = Path(out) if out_given else Path(artifacts) / "tables"
+    out = Path(out) if out_given else Path(artifacts) / "tables" / ("" if testset == "ours" else testset)
     for label, table in report.tables.items():
         for fmt in formats:
             if unwritable is None:
@@ -4005,7 +4071,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
                         raise
                     unwritable = e.strerror or str(e)
         click.echo("\n" + render_table(table, "md"))
-    if compare_paper:
+    if compare_paper and any("verdicts" in t for t in report.tables.values()):
         click.echo("\n" + verdict_summary(report.tables.values()))
     if report.missing and not train_missing:
         click.echo(f"{len(report.missing)} cells are missing (shown as {MISSING}), about {report.missing_cpu_h:.1f} "
@@ -4214,6 +4280,138 @@ def paper_results():
             mean, sem = cell.split("±")
             out[env_name, float(train_sigma), float(test_sigma), arch] = (float(mean), float(sem))
     return out
+
+
+# --- The authors' release: their test bodies and per-body returns ------------------------------
+# amathislab/dmap (MIT) ships each test body as an MJCF, pybullet_m/xmls/<env>/
+# test_sigma_between_0_0<k>/<env>_perturbed_<i>.xml, built from the same stock MJCF as ours, and
+# the return of every test body under data/<env>/performance/<name>.json, keyed by test set, in
+# body order i. `import-paper` reads a checkout of it into artifacts/ (facts only, no code).
+AUTHORS_REPO = "amathislab/dmap"
+PAPER_RETURNS = ROOT / "artifacts" / "paper" / "returns.json"
+# Their file names' arch token -> ours (the names put env and arch in either order).
+AUTHORS_ARCHS = {"dmap_ne": "dmap-ne", "dmap": "dmap", "tcn": "tcn", "rma": "rma", "oracle": "oracle",
+                 "simple": "simple"}
+AUTHORS_FILE = re.compile(rf"(?:({'|'.join(ENV_NAMES)})_)?({'|'.join(AUTHORS_ARCHS)})(?:_({'|'.join(ENV_NAMES)}))?"
+                          r"_sigma_0(\d)_seed_(\d+)\.json")
+
+
+def authors_folder(test_sigma):
+    return f"test_sigma_between_0_0{round(test_sigma * 10)}"
+
+
+def _segment_length(geom):
+    """What a length parameter scales: a capsule's fromto span, or (HalfCheetah) its half-length."""
+    if geom.get("fromto") is not None:
+        v = _vec(geom.get("fromto"))
+        return float(np.linalg.norm(v[3:] - v[:3]))
+    return float(_vec(geom.get("size"))[1])
+
+
+def authors_body(env_name, xml_text):
+    """(p in MORPHOLOGY order, the largest spread within one parameter) of one authors' body:
+    each parameter's ratio to the stock geom, minus 1 (radius for thickness, segment length for
+    length), averaged over the geoms it drives; the spread says they agree."""
+    ours = {g.get("name"): g for g in ET.fromstring(xml_text).iter("geom")}
+    stock = {g.get("name"): g for g in _stock_tree(env_name).getroot().iter("geom")}
+    p, spread = [], 0.0
+    for _, kind, names in MORPHOLOGY[env_name]:
+        measure = (lambda g: _vec(g.get("size"))[0]) if kind == "thickness" else _segment_length
+        values = [measure(ours[n]) / measure(stock[n]) - 1.0 for n in names]
+        p.append(float(np.mean(values)))
+        spread = max(spread, max(values) - min(values))
+    return np.array(p), spread
+
+
+def import_authors(repo_dir, commit, log=print):
+    """Their 4 x 4 test sets into artifacts/testsets/paper/ and their per-body returns into
+    PAPER_RETURNS, each with its provenance (repository, commit, path) and checksum."""
+    repo_dir = Path(repo_dir)
+    for env_name in ENV_NAMES:
+        for sigma in SIGMAS_TEST:
+            folder = Path("pybullet_m/xmls") / env_name / authors_folder(sigma)
+            read = [authors_body(env_name, (repo_dir / folder / f"{env_name}_perturbed_{i}.xml").read_text())
+                    for i in range(TESTSET_SIZE)]
+            spread = max(s for _, s in read)
+            if spread > 1e-9:
+                raise DmapError(f"{folder}: the geoms of one parameter disagree by {spread:.2g}")
+            bodies = (np.round(np.array([p for p, _ in read]), 6) + 0.0).tolist()   # + 0.0: no -0.0
+            write_atomic(testset_path(env_name, sigma, "paper"), testset_text(env_name, sigma, bodies, {
+                "source": {"repository": AUTHORS_REPO, "commit": commit, "path": str(folder)}}))
+            log(f"{testset_path(env_name, sigma, 'paper').relative_to(ROOT)}: {len(bodies)} bodies")
+    envs, seeds = {}, {}
+    for env_name in ENV_NAMES:
+        folder = repo_dir / "data" / env_name / "performance"
+        for path in sorted(folder.glob("*.json")):
+            match = AUTHORS_FILE.fullmatch(path.name)
+            if match is None or env_name not in match.group(1, 3):
+                raise DmapError(f"{path}: not a performance file of {env_name}")
+            arch, train, seed = AUTHORS_ARCHS[match[2]], f"0.{match[4]}", int(match[5])
+            (run,) = json.loads(path.read_text()).values()   # one run per file
+            cell = envs.setdefault(env_name, {}).setdefault(arch, {}).setdefault(train, {})
+            for test_sigma in SIGMAS_TEST:
+                cell.setdefault(str(test_sigma), {})[seed] = np.round(run["results"][authors_folder(test_sigma)], 3).tolist()
+    for env_name, archs in envs.items():   # seeds in ascending order, listed (Ant Oracle 0.5 has no seed 2)
+        for arch, trains in archs.items():
+            for train, tests in trains.items():
+                seeds.setdefault(env_name, {}).setdefault(arch, {})[train] = ids = sorted(tests["0.1"])
+                for test, by_seed in tests.items():
+                    tests[test] = [by_seed[k] for k in ids]
+    data = {"source": {"repository": AUTHORS_REPO, "commit": commit, "path": "data/<env>/performance"},
+            "seeds": seeds, "envs": envs}
+    write_atomic(PAPER_RETURNS, json.dumps(data | {"sha256": _canonical_sha256(data)}, separators=(",", ":")) + "\n")
+    log(f"{PAPER_RETURNS.relative_to(ROOT)}: {sum(len(t) for a in envs.values() for t in a.values())} "
+        f"(env, arch, train σ) cells of per-body returns")
+
+
+def _canonical_sha256(data):
+    return hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+@functools.cache
+def paper_returns():
+    """{(env, arch, train sigma, test sigma): {seed: per-body returns}} of the authors' release,
+    checked against its checksum."""
+    try:
+        data = json.loads(PAPER_RETURNS.read_text())
+        ok = data.pop("sha256") == _canonical_sha256(data)
+    except (OSError, ValueError, KeyError) as e:
+        raise DmapError(f"{PAPER_RETURNS} is missing or corrupt ({e}): restore it with "
+                        "`git checkout -- artifacts/paper`") from None
+    if not ok:
+        raise DmapError(f"{PAPER_RETURNS} fails its checksum: restore it with `git checkout -- artifacts/paper`")
+    return {(e, a, float(train), float(test)): dict(zip(data["seeds"][e][a][train], map(np.asarray, runs)))
+            for e, archs in data["envs"].items() for a, trains in archs.items()
+            for train, tests in trains.items() for test, runs in tests.items()}
+
+
+def body_geometry(xml_text):
+    """{link: (centre of mass relative to the torso's, mass, sorted shape sizes)} of a body's links
+    with mass as
+    PyBullet loads it: what two constructions of one body must share. (Shapes are read from the
+    visual data, which the MJCF importer builds from the same geoms: getCollisionShapeData
+    crashes on these links in pybullet 3.2.7.)"""
+    import pybullet as pb
+    client = pb.connect(pb.DIRECT)
+    try:
+        with _mjcf_file(xml_text) as path:
+            ids = pb.loadMJCF(path, physicsClientId=client)
+        links = {}
+        for body in ids:
+            shapes = pb.getVisualShapeData(body, physicsClientId=client)
+            parts = [(-1, pb.getBodyInfo(body, physicsClientId=client)[0].decode(),
+                      pb.getBasePositionAndOrientation(body, physicsClientId=client)[0])]
+            parts += [(j, pb.getJointInfo(body, j, physicsClientId=client)[12].decode(),
+                       pb.getLinkState(body, j, physicsClientId=client)[0])
+                      for j in range(pb.getNumJoints(body, physicsClientId=client))]
+            for j, name, com in parts:
+                mass = pb.getDynamicsInfo(body, j, physicsClientId=client)[0]
+                if mass > 0:   # the massless joint links of the importer carry no geometry
+                    links[name] = (np.array(com), mass, sorted(tuple(np.round(v[3], 6)) for v in shapes if v[1] == j))
+    finally:
+        pb.disconnect(client)
+    torso = links["torso"][0]
+    return {name: (com - torso, mass, dims) for name, (com, mass, dims) in links.items()}
 
 
 # --- Benchmarks (python dmap.py bench): ratios measured side by side in one run ---------------

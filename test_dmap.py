@@ -300,6 +300,66 @@ def test_testset_seed_stream_is_not_a_training_stream():
         assert round(float(dmap.sample_morphology("hopper", 0.1, rng)[0]), 6) not in first
 
 
+@pytest.mark.parametrize("env_name", ENVS)
+def test_the_authors_bodies_are_ours_built_from_their_recovered_p(env_name):
+    """A body of the authors' release (committed: artifacts/paper/mjcf) gives back its p, and our
+    construction from that p has their masses, shapes and, but for HalfCheetah, link positions
+    (relative to the torso; the start height differs, see the README)."""
+    xml = (dmap.ROOT / "artifacts" / "paper" / "mjcf" / f"{env_name}_sigma0.7_0.xml").read_text()
+    p, spread = dmap.authors_body(env_name, xml)
+    body = dmap.load_testset(env_name, 0.7, "paper")[0][0]
+    np.testing.assert_allclose(p, body, atol=5e-7)
+    assert spread < 1e-12 and np.abs(body).max() <= 0.7
+    theirs, ours = dmap.body_geometry(xml), dmap.body_geometry(dmap.perturbed_mjcf(env_name, body)[0])
+    assert set(theirs) == set(ours)
+    for link, (com, mass, shapes) in theirs.items():
+        assert mass == pytest.approx(ours[link][1], rel=1e-5)
+        np.testing.assert_allclose(np.array(shapes), np.array(ours[link][2]), atol=2e-6)
+    moved = max(np.abs(com - ours[link][0]).max() for link, (com, _, _) in theirs.items())
+    if env_name == "half_cheetah":   # their torso grows forwards only, their limbs move along `pos`
+        assert 0.005 < moved < 0.02
+    else:
+        assert moved < 1e-5
+
+
+def test_the_released_returns_reproduce_the_papers_printed_tables(tmp_path, monkeypatch):
+    returns, printed = dmap.paper_returns(), dmap.paper_results()
+    assert len(printed) == 288
+    for (env_name, train, test, arch), (mean, sem) in printed.items():
+        ours = dmap.mean_sem(returns[env_name, arch, train, test])
+        assert abs(ours[0] - mean) <= 0.5 + 1e-9 and abs(ours[1] - sem) <= 0.5 + 1e-9
+    assert sorted(returns["ant", "oracle", 0.5, 0.5]) == [0, 1, 3, 4, 5]     # the release has no seed 2 there
+    edited = tmp_path / "returns.json"
+    edited.write_text(dmap.PAPER_RETURNS.read_text().replace("1", "2", 1))
+    monkeypatch.setattr(dmap, "PAPER_RETURNS", edited)
+    dmap.paper_returns.cache_clear()
+    try:
+        with pytest.raises(dmap.DmapError, match="fails its checksum"):
+            dmap.paper_returns()
+    finally:
+        dmap.paper_returns.cache_clear()
+
+
+def test_an_eval_on_the_papers_bodies_is_its_own_file_and_compares_body_by_body(tmp_path):
+    cell = dmap.Cell("hopper", "simple", 0.3, 0)
+    dmap.train(dmap.TrainConfig.for_cell(cell, "smoke"), tmp_path, progress=False, log=lambda *_: None)
+    ours, = dmap.evaluate_cell(tmp_path, cell, [0.3], n_bodies=2, log=lambda *_: None)
+    before = ours.read_bytes()
+    paper, = dmap.evaluate_cell(tmp_path, cell, [0.3], n_bodies=2, log=lambda *_: None, testset="paper")
+    assert paper.name == "eval_sigma0.3_bodies2_paper.json" and ours.read_bytes() == before
+    assert json.loads(paper.read_text())["testset"] == "paper"
+    artifacts = dmap.Artifacts(tmp_path)
+    got = {t: artifacts.results(cell, [0], 0.3, 2, testset=t)[0] for t in dmap.TESTSETS}
+    assert not np.array_equal(got["ours"], got["paper"])                 # other bodies, other returns
+    table = dmap.build_table("tab:ood_sigma_03", tmp_path, ["hopper"], [0.3], [0], "smoke", 2, True, "paper")
+    c = table["rows"][1][-1][0]                                          # Hopper σ=0.3, Simple
+    theirs = np.mean(list(dmap.paper_returns()["hopper", "simple", 0.3, 0.3].values()), axis=0)[:2]
+    assert c["vs_paper"][0] == pytest.approx(np.mean(got["paper"] - theirs))
+    assert "ours − paper" in dmap.cell_text(c) and "the paper's own" in table["caption"]
+    problems, files = dmap.verify_integrity(tmp_path)
+    assert not problems
+
+
 def test_testset_missing_or_edited_is_refused(tmp_path, monkeypatch):
     shutil.copytree(dmap.TESTSET_DIR, tmp_path / "testsets")
     monkeypatch.setattr(dmap, "TESTSET_DIR", tmp_path / "testsets")
@@ -1867,14 +1927,14 @@ def test_verify_is_bit_for_bit_on_the_cpu_that_evaluated_and_statistical_elsewhe
     cell = dmap.Cell("hopper", "simple", 0.1, 0)
     dmap.train(smoke_cfg(), tmp_path, progress=False, log=lambda *_: None)
     path, = dmap.evaluate_cell(tmp_path, cell, test_sigmas=[0.1], n_bodies=2, log=lambda *_: None)
-    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, path, 2))
+    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, "ours", path, 2))
     assert ok and "2 bodies bit-identical on the CPU that wrote them" in line
     data = json.loads(path.read_text())
     path.write_text(json.dumps(data | {"returns": [data["returns"][0] + 1e-3, data["returns"][1]]}))
-    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, path, 2))
+    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, "ours", path, 2))
     assert not ok and "differ on the CPU that wrote them" in line
     path.write_text(json.dumps(data | {"machine": {"cpu_model": "Another CPU", "torch_cpu_capability": "NONE"}}))
-    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, path, 2))
+    ok, line = dmap._reevaluate((tmp_path, cell, 0.1, "ours", path, 2))
     assert ok and "written on Another CPU, re-evaluated here: mean difference +0.0 ± 0.0 over 2 bodies" in line
 
 
