@@ -6,7 +6,7 @@ constants and config -> I/O helpers -> morphology, environments and the history 
 networks -> SAC -> replay and env workers -> cells and artifacts -> training -> evaluation and
 statistics -> the reproduce grid -> tables -> figures -> CLI -> appendix (the paper's values,
 benchmarks).
-The specification this file implements is SPEC.md; `python dmap.py --help` lists the commands.
+The README states every design decision the paper leaves open; `python dmap.py --help` lists the commands.
 """
 from __future__ import annotations
 
@@ -39,7 +39,7 @@ from torch.nn import functional as F
 
 # =============================================================================================
 # 1. Constants, profiles and the training config
-# Owns every fixed number of the paper, SPEC.md and the authors' SAC, and the errors; uses nothing
+# Owns every fixed number of the paper and of the authors' SAC, the profiles, and the errors; uses nothing
 # else in this file.
 # =============================================================================================
 
@@ -60,13 +60,13 @@ ARCH_LABELS = {"simple": "Simple", "oracle": "Oracle", "tcn": "TCN", "rma": "RMA
                "dmap-ne": "DMAP-ne"}
 ENV_LABELS = {"ant": "Ant", "half_cheetah": "Half Cheetah", "walker": "Walker", "hopper": "Hopper"}
 TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
-# Budgets (SPEC §4); every value can be overridden by a flag of `train` (RMA_PROFILES' cannot).
+# Budgets (the README's "Training, evaluation, the grid"); every value can be overridden by a flag of `train` (RMA_PROFILES' cannot).
 PROFILES = {
     "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2, "buffer_size": 4000,
               "log_every": 100, "checkpoint_every": 200},
     "quick": {"env_steps": 200_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 2000, "checkpoint_every": 10_000},
-    # Oracle on hopper sigma 0.3 stands at 200-600 k env steps and hops from ~700 k (issue 14's A/B)
+    # Oracle on hopper sigma 0.3 stands at 200-600 k env steps and hops from ~700 k (README: "How the budget was chosen")
     "medium": {"env_steps": 1_000_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
                "log_every": 10_000, "checkpoint_every": 50_000},
     "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2,
@@ -92,7 +92,7 @@ SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
 REPLAY_SIZE = {"ant": 1_000_000, "half_cheetah": 300_000, "walker": 300_000, "hopper": 300_000}
 PRIORITIZED = {"ant": False, "half_cheetah": True, "walker": True, "hopper": True}
 PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
-# RMA phase 2 (SPEC §3, ref): rounds x episodes gathered by the student, epochs over the growing set.
+# RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors' code): rounds x episodes gathered by the student, epochs over the growing set.
 RMA_HPARAMS = {"rma_lr": 1e-3, "rma_batch_size": 32}
 RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
                 "quick": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
@@ -454,8 +454,7 @@ def perturbed_mjcf(env_name, p):
     """The stock MJCF of env_name with morphology p applied: (XML text, vertical lift).
 
     The body is then moved vertically so that its lowest point sits where the stock body's
-    does: raised by leg lengthening (SPEC §2: no body starts inside the floor) and, beyond the
-    SPEC, lowered by shortening, so a short-legged body starts standing rather than falling,
+    does: raised by leg lengthening (no body starts inside the floor) and lowered by shortening, so a short-legged body starts standing rather than falling,
     and "0.64 x its initial z" is measured on the body's own standing height.
     """
     p = check_morphology(env_name, p)
@@ -520,7 +519,7 @@ class MorphRobot:
 
     def alive_bonus(self, z, pitch):
         # Walker and Hopper: end when the torso falls below 0.64 x its start height (0.8 for
-        # the stock body, the stock rule) or pitches past 1 rad (SPEC §2, ref).
+        # the stock body, the stock rule) or pitches past 1 rad (the authors' code).
         if self.walker_termination:
             return +1 if z > 0.64 * self.initial_z and abs(pitch) < 1.0 else -1
         return super().alive_bonus(z, pitch)
@@ -780,7 +779,7 @@ def load_testset(env_name, sigma, testset="ours"):
 
 # =============================================================================================
 # 4. Networks
-# Owns every actor and critic of SPEC §3, the arch registry and the encoders' precision. Uses
+# Owns every actor and critic (paper §3, Appendix Table "Parameters of SAC"), the arch registry and the encoders' precision. Uses
 # sections 1-2 and torch.
 # Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
 # =============================================================================================
@@ -1197,7 +1196,7 @@ def n_params(module, trainable_only=False):
 
 # =============================================================================================
 # 5. Soft Actor-Critic
-# Owns the SAC losses, one gradient update (SPEC §4 hyperparameters) and the malloc setting its
+# Owns the SAC losses, one gradient update (the paper's Appendix, "Hyperparameters") and the malloc setting its
 # temporaries want. Uses section 4.
 # A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
 # =============================================================================================
@@ -1329,7 +1328,7 @@ def random_batch(env_name, batch_size, device="cpu", generator=None):
 
 # =============================================================================================
 # 6. Replay and env workers
-# Owns the replay buffer (histories gathered by index, SPEC §4), the prioritised sum tree and the
+# Owns the replay buffer (histories gathered by index), the prioritised sum tree and the
 # env worker processes with their process-wide settings. Uses sections 1-5.
 # =============================================================================================
 
@@ -1417,7 +1416,7 @@ def memory_bytes(device):
 
 
 class Replay:
-    """Each transition stored once, one stream per env worker; H(t) gathered by index (SPEC §4).
+    """Each transition stored once, one stream per env worker; H(t) gathered by index.
 
     Slot j of stream e holds the pair (s_j, a_j), r_j, s'_j, done_j (terminated; with
     time_limit terminal also at the time limit), the body p_j and k_j, the steps since its
@@ -1608,13 +1607,13 @@ class Rollout:
 
 # =============================================================================================
 # 7. Cells and artifacts
-# Owns the cell key, the artifact layout (SPEC §5), a cell's training config and the rules of
+# Owns the cell key, the artifact layout, a cell's training config and the rules of
 # "done": trained with this config, intact, evaluated on which test set and body count. Uses 1-6.
 # =============================================================================================
 
 @dataclasses.dataclass(frozen=True)
 class Cell:
-    """One cached result (SPEC §5): (env, arch, sigma, seed), validated, sigma a canonical float.
+    """One cached result: (env, arch, sigma, seed), validated, sigma a canonical float.
 
     Its files live in dir(root) = root/<env>/<arch>/sigma<σ>/seed<k>. A dmap-ne cell holds only
     eval files: its weights are those of its `source`, the dmap cell; an rma cell `needs` the
@@ -1677,7 +1676,7 @@ def _option(help, type=None, choices=None):
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Everything that determines a cell's result (SPEC §4-5), validated on construction.
+    """Everything that determines a cell's result, validated on construction.
 
     for_cell() fills it from the profile and the defaults; config.json holds as_dict(). The
     fields made with _option() are the `train` command's options (generated from them)."""
@@ -1694,7 +1693,7 @@ class TrainConfig:
     num_envs: int = _option("Env worker processes.", int)
     log_every: int = _option("Env steps between curve.csv rows.", int)
     checkpoint_every: int = _option("Env steps between checkpoints.", int)
-    # replay (SPEC §4): prioritised for all but ant
+    # replay: prioritised for all but ant
     buffer_size: int = _option("Replay capacity (transitions).", int)
     prioritized: bool = None
     # the paper's SAC (SAC_HPARAMS)
@@ -1957,7 +1956,7 @@ def load_eval(path, cell, test_sigma, field="returns", testset="ours"):
 
 # --- Artifacts: the layout of cached cells and the rules of "done" ----------------------------
 class Artifacts:
-    """A root of cached cells (SPEC §5): the only code that knows where a cell's files are and
+    """A root of cached cells: the only code that knows where a cell's files are and
     when a cell counts as trained (with which config and profile, intact) or evaluated (on
     which test set and body count)."""
 
@@ -2125,7 +2124,7 @@ class Artifacts:
 
 # =============================================================================================
 # 8. Training
-# Owns `train`: one resumable SAC run or RMA phase 2 that writes one cell (SPEC §4-5), its
+# Owns `train`: one resumable SAC run or RMA phase 2 that writes one cell, its
 # checkpoints, signals and curves. Uses sections 1-7.
 # =============================================================================================
 
@@ -2315,7 +2314,7 @@ def _progress(enabled, length, label):
 
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
-    """Train one cell (SAC, SPEC §4) into root/<env>/<arch>/sigma<σ>/seed<k> (SPEC §5); resumable."""
+    """Train one cell (SAC) into root/<env>/<arch>/sigma<σ>/seed<k>; resumable."""
     artifacts = Artifacts(root)
     d = artifacts.dir(cfg.cell)
     if not force and d.is_dir() and not os.access(d, os.W_OK) and artifacts.status(cfg) == "done":
@@ -2429,7 +2428,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
 
 
 def train_rma(cfg, root, d, status, device, threads, progress, log):
-    """RMA phase 2 (SPEC §3): regress a TCN adapter onto the frozen Oracle's z(p), on histories
+    """RMA phase 2 (paper: "The morphology encoding can be regressed"): regress a TCN adapter onto the frozen Oracle's z(p), on histories
     the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first.
     Resumable like train_sac: a checkpoint after every round and on SIGINT/SIGTERM."""
     device = pick_device(device)
@@ -2508,7 +2507,7 @@ def _fit_adapter(actor, opt, data, cfg, stop):
 
 # =============================================================================================
 # 9. Evaluation and statistics
-# Owns the zero-shot evaluator, the eval files and mean +- SEM / the paired t-test (SPEC §6).
+# Owns the zero-shot evaluator, the eval files and mean +- SEM / the paired t-test (paper Appendix, "Performance summary").
 # Uses sections 1-8.
 # =============================================================================================
 
@@ -2612,7 +2611,7 @@ def _eval_chunk(args):
 
 def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bodies=TESTSET_SIZE, log=print,
                   testset="ours"):
-    """Zero-shot eval of a trained cell on the fixed test sets -> eval_sigma<σ>.json (SPEC §6);
+    """Zero-shot eval of a trained cell on the fixed test sets -> eval_sigma<σ>.json;
     on the paper's bodies (testset "paper") -> eval_sigma<σ>_paper.json.
 
     dmap-ne reads the dmap cell's weights with every e_j zeroed; its files go to the dmap-ne cell.
@@ -2706,7 +2705,7 @@ def mean_sem(per_seed):
 
 
 def paired_test(per_seed_a, per_seed_b):
-    """Paired t-test across test bodies on per-body means over the seeds both have (SPEC §6):
+    """Paired t-test across test bodies on per-body means over the seeds both have:
     (mean per-body difference b - a, p, number of seeds paired)."""
     from scipy.stats import ttest_rel
     seeds = sorted(set(per_seed_a) & set(per_seed_b))
@@ -3046,7 +3045,7 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
 
 # =============================================================================================
 # 11. Tables
-# Owns every table of the paper (SPEC §7) as Markdown, LaTeX and CSV, a cell without results shown
+# Owns every table of the paper as Markdown, LaTeX and CSV, a cell without results shown
 # missing, never invented; and reproduce_grid, a grid filled then tabled (its report). Uses 1-10
 # and the paper's values (appendix).
 # =============================================================================================
@@ -4481,7 +4480,7 @@ def matmul_gflops(n=512):
     return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
 
 
-BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3, "rma": 1.3}   # issue 15: bf16 update speed-up over fp32
+BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3, "rma": 1.3}   # the bf16 update speed-up over fp32 aimed at
 
 
 def bench_update(envs=("ant", "hopper"), batch_size=256):
@@ -4596,7 +4595,7 @@ def bench_joint_controllers(env_name="ant", batch_size=256):
 
 def bench_mlp_bf16(env_name="hopper", batch_size=256):
     """The Oracle's twin critics and actor MLP, forward + backward, fp32 against bf16 autocast
-    (interleaved): whether bf16 pays beyond the encoders (issue 15 asked the bench to decide)."""
+    (interleaved): whether bf16 pays beyond the encoders (the bench decides)."""
     sac, batch = SAC("oracle", env_name), random_batch(env_name, batch_size)
 
     def critic(bf16):

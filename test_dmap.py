@@ -675,7 +675,7 @@ def test_freed_memory_is_reused_instead_of_page_faulting():
 # ---------------------------------------------------------------------------------------------
 
 def test_replay_history_equals_the_online_history():
-    """At episode starts, mid-episode and across the ring's wrap-around (SPEC §4)."""
+    """At episode starts, mid-episode and across the ring's wrap-around."""
     replay = dmap.Replay("hopper", 2, 2 * 150, prioritized=True)
     rollout = dmap.Rollout("hopper", 0.3, 2, seed=3)
     rng, online = np.random.default_rng(0), []
