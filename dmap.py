@@ -181,14 +181,16 @@ def read_json(path, fix):
     return data
 
 
-def _torch_load(path, data=None):
+POLICY_FIX = "restore it from git, or retrain the cell with --force"
+
+
+def _torch_load(path, data=None, fix="delete it and rerun (a checkpoint restarts its cell from scratch)"):
     """torch.load of our own files (or of `data`, the bytes read from `path`); a truncated or
-    foreign file is one clear error."""
+    foreign file is one clear error that says `fix`."""
     try:
         return torch.load(path if data is None else io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as e:  # noqa: BLE001  (zip, pickle and OS errors all mean the same here)
-        raise DmapError(f"{path} is corrupt or truncated ({type(e).__name__}): delete it and rerun "
-                        "(a checkpoint restarts its cell from scratch)") from None
+        raise DmapError(f"{path} is corrupt or truncated ({type(e).__name__}): {fix}") from None
 
 
 def save_torch_atomic(path, obj):
@@ -1794,6 +1796,19 @@ class TrainConfig:
         return out
 
 
+CONFIG_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,)}
+
+
+def check_config_types(path, config):
+    """A stored config whose value has the wrong JSON type ("600" for 600) is a broken cell, not a
+    missing one (its comparison with any config would fail, and so would its advice)."""
+    for f in dataclasses.fields(TrainConfig):
+        value = config.get(f.name)
+        if value is not None and (not isinstance(value, CONFIG_TYPES[f.type])
+                                  or (isinstance(value, bool) and f.type != "bool")):
+            raise DmapError(f"{path}: {f.name} is {value!r}, not a JSON {f.type}: retrain the cell with --force")
+
+
 def net_options(cfg):
     """What build_nets needs of a cell's config (a stored dict; cells from before these keys: the defaults)."""
     return {key: cfg.get(key, LEGACY_CONFIG[key]) for key in ("attention", "precision", "conv")}
@@ -1884,13 +1899,13 @@ def check_policy_file(d, load=False):
     if not ok:
         raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
-    state = _torch_load(d / "policy.pt", data) if load else None
+    state = _torch_load(d / "policy.pt", data, POLICY_FIX) if load else None
     try:
         here = Artifacts.cell_at(d)
     except DmapError:   # a cell directory copied elsewhere has no name to compare
         return meta, state
     if meta["policy_sha256"] not in _WEIGHTS_CELL:   # the same bytes hold the same cell: load them once
-        loaded = state if state is not None else _torch_load(d / "policy.pt", data)
+        loaded = state if state is not None else _torch_load(d / "policy.pt", data, POLICY_FIX)
         cfg = loaded.get("config") if isinstance(loaded, dict) else None
         _WEIGHTS_CELL[meta["policy_sha256"]] = tuple(cfg.get(k) for k in ("env", "arch", "sigma", "seed")) \
             if isinstance(cfg, dict) else None
@@ -1939,9 +1954,6 @@ def load_eval(path, cell, test_sigma, field="returns", testset="ours"):
         checked = data.get("results_sha256") == results_checksum(data)
     except (ValueError, KeyError, TypeError) as e:
         raise DmapError(f"{path} is corrupt ({type(e).__name__}: {e})") from None
-    if not checked:
-        raise DmapError(f"{path}: its per-body numbers fail their checksum (results_sha256: edited, "
-                        "or written before eval files carried one)")
     if whose != (cell.env, cell.arch, cell.sigma, cell.seed, test_sigma):
         raise DmapError(f"{path} is the eval of {'/'.join(map(str, whose[:4]))} on σ {whose[4]}, not of "
                         f"{cell.label} on σ {test_sigma}")
@@ -1951,6 +1963,9 @@ def load_eval(path, cell, test_sigma, field="returns", testset="ours"):
         raise DmapError(f"{path} is corrupt (its per-body lists differ in length)")
     if not all(np.isfinite(v).all() for v in lists.values()):
         raise DmapError(f"{path} is corrupt (a value that is not finite)")
+    if not checked:
+        raise DmapError(f"{path}: its per-body numbers fail their checksum (results_sha256: edited, "
+                        "or written before eval files carried one)")
     return lists.get(field), policy
 
 
@@ -2058,6 +2073,7 @@ class Artifacts:
         d = self.dir(cell.source)
         meta, _ = check_policy_file(d)
         config = read_json(d / "config.json", "retrain the cell with --force")
+        check_config_types(d / "config.json", config)
         oracle = self.dir(cell.source.needs) / "meta.json" if cell.source.arch == "rma" else None
         if oracle is not None and oracle.exists() and "oracle_policy_sha256" in meta and \
                 read_json(oracle, "retrain that cell with --force").get("policy_sha256") != meta["oracle_policy_sha256"]:
@@ -2193,8 +2209,10 @@ def read_curve(path):
         if curve.dtype.names is None or not {"env_step", "round"} & set(curve.dtype.names):
             raise ValueError("neither an env_step nor a round column")
         return np.atleast_1d(curve)
-    except (OSError, ValueError) as e:
-        raise DmapError(f"{path} is corrupt ({str(e).splitlines()[0]}): it is rewritten by training; retrain "
+    except (OSError, ValueError) as e:   # numpy's first line says only "Some errors were detected !"
+        lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+        detail = next((line for line in lines if line.startswith("Line #")), lines[0] if lines else type(e).__name__)
+        raise DmapError(f"{path} is corrupt ({detail}): it is rewritten by training; retrain "
                         "the cell with --force, or restore it from git") from None
 
 
@@ -3807,7 +3825,10 @@ MAX_LIST = 10_000   # seeds in one --seeds range: a typo like 0-1000000000 is an
 
 
 def _list(text, cast, allowed=None, what="value"):
-    items = [x.strip() for x in text.split(",") if x.strip()]
+    items = [x.strip() for x in text.split(",")]
+    if len(items) > 1 and not all(items):   # "0.3,,0.5": a typo, not a shorter list
+        raise DmapError(f"empty item in the {what} list {text!r}")
+    items = [x for x in items if x]
     out = []
     for x in items:
         if cast is int:
@@ -3871,7 +3892,7 @@ def cli():
 def import_paper(repo_dir, commit):
     """Read the authors' test bodies and per-body returns into artifacts/ (the `paper` test set).
 
-    Example: git clone https://github.com/amathislab/dmap && python dmap.py import-paper --from dmap
+    Example: python dmap.py import-paper --from ../dmap   (a git clone of amathislab/dmap)
     """
     if commit is None:
         out = subprocess.run(["git", "-C", repo_dir, "rev-parse", "HEAD"], capture_output=True, text=True)

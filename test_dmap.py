@@ -1051,6 +1051,30 @@ def test_conv_is_part_of_the_cell_chosen_by_the_cpu_and_honoured_by_every_path(t
         assert torch.equal(*means) == (b < dmap.BANDED_MIN_BATCH)     # each path ran what it says
 
 
+def test_misuse_typed_config_empty_list_items_corrupt_policy_and_curve_are_clear(tmp_path):
+    cfg = smoke_cfg()
+    d = dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+    config = json.loads((d / "config.json").read_text())
+    (d / "config.json").write_text(json.dumps(config | {"env_steps": "600"}))   # a wrongly typed value
+    artifacts = dmap.Artifacts(tmp_path)
+    assert artifacts.state(cfg.cell, "smoke", 2) == "broken"                     # listed with its --force line
+    assert "env_steps is '600', not a JSON int: retrain the cell with --force" in artifacts.problem(cfg.cell)
+    (d / "config.json").write_text(json.dumps(config))
+    for bad in ("0.3,,0.5", "0.3,"):
+        with pytest.raises(dmap.DmapError, match="empty item in the sigma list"):
+            dmap._list(bad, float, dmap.SIGMAS_TRAIN, "sigma")
+    curve = (d / "curve.csv").read_text()
+    (d / "curve.csv").write_text(curve + "1,2\n")
+    with pytest.raises(dmap.DmapError, match=r"curve.csv is corrupt \(Line #\d+ \(got 2 columns"):
+        dmap.read_curve(d / "curve.csv")
+    (d / "policy.pt").write_bytes((d / "policy.pt").read_bytes()[:100])
+    with pytest.raises(dmap.DmapError, match="retrain the cell with --force") as e:
+        dmap.check_policy_file(d, load=True)
+    assert "checkpoint" not in str(e.value)                                       # a policy is no checkpoint
+    with pytest.raises(dmap.DmapError, match="truncated.*restore it from git, or retrain the cell with --force"):
+        dmap._torch_load(d / "policy.pt", fix=dmap.POLICY_FIX)
+
+
 def test_threads_default_to_one_per_process():
     assert dmap.DEFAULT_THREADS == 1
     assert re.search(r"--threads INTEGER +Torch threads.\s+\[default: 1\]", run_cli("train", "--help").stdout)
@@ -1898,7 +1922,8 @@ def test_verify_passes_on_committed_cells_and_names_each_broken_file(tmp_path, m
         shutil.copytree(d, tmp_path / d.relative_to(COMMITTED.root))
     out = run_cli("verify", "--bodies", "1", "--artifacts", str(tmp_path))
     assert out.returncode == 0, out.stderr
-    assert "checksums: 8 eval files of 2 cells pass, 0 problems" in out.stdout and "consistent" in out.stdout
+    n = sum(1 for d in cells for _ in d.glob("eval_sigma*.json"))
+    assert f"checksums: {n} eval files of 2 cells pass, 0 problems" in out.stdout and "consistent" in out.stdout
     seed0, seed1 = (tmp_path / d.relative_to(COMMITTED.root) for d in cells)
     edited = seed0 / "eval_sigma0.1.json"
     good = edited.read_text()
@@ -1920,7 +1945,7 @@ def test_verify_passes_on_committed_cells_and_names_each_broken_file(tmp_path, m
     path.write_text(path.read_text().replace('"bodies": [\n    [', '"bodies": [\n    [0.1', 1))
     problems, passed = dmap.verify_integrity(tmp_path)
     assert problems == ["test set testsets/hopper_sigma0.5.json was edited or is corrupt (checksum mismatch): "
-                        "restore it with `git checkout -- artifacts/testsets`"] and len(passed) == 6
+                        "restore it with `git checkout -- artifacts/testsets`"] and len(passed) == n - 2
 
 
 def test_verify_is_bit_for_bit_on_the_cpu_that_evaluated_and_statistical_elsewhere(tmp_path):
