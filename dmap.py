@@ -3378,9 +3378,10 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
 
 # Each figure reads cached cells only (training happens in `train` / `reproduce --train`); the
 # analyses that need new episodes (attention, UMAP, sweep, adaptation) run the trained policies.
-FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep", "adaptation", "bodies")
+FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep", "adaptation", "bodies", "paper")
 NEEDS_ANT = ("limb_sweep",)   # the paper's single-limb sweep is of the Ant, whatever --envs says
-ARCH_COLORS = {"simple": "#7f7f7f", "oracle": "#1f77b4", "tcn": "#ff7f0e", "rma": "#9467bd", "dmap": "#2ca02c"}
+ARCH_COLORS = {"simple": "#7f7f7f", "oracle": "#1f77b4", "tcn": "#ff7f0e", "rma": "#9467bd", "dmap": "#2ca02c",
+               "dmap-ne": "#98df8a"}
 WINDOW = 30  # steps per speed average (paper §4.4)
 # Bodies per seed the analyses run: each is a 1000-step episode, and attention + UMAP + adaptation
 # on 100 bodies x 3 seeds are 1.7 M env steps (~25 min on one core); 20 keep `figures` near 5 min
@@ -3791,9 +3792,64 @@ def fig_bodies(ctx):
     return fig
 
 
+VERDICT_COLORS = {"agree": "#2ca02c", "disagree": "#d62728", "untested": "#dddddd"}
+
+
+def fig_paper(ctx):
+    """Ours against the paper: left, each (env, train σ, test σ, arch) that has cells, our mean
+    return against the paper's, with the diagonal and a ±10 % band; right, the verdict grid of
+    the four two-arch tables (every env and σ) coloured agree / disagree / untested."""
+    plt = _plt()
+    fig, (ax, grid) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1, 1.5]})
+    paper, artifacts, points = paper_results(), Artifacts(ctx["root"]), 0
+    for arch in ALL_ARCH_ORDER:
+        xy = [(paper[e, sigma, t, arch][0], mean_sem(r)[0])
+              for e in ctx["envs"] for sigma in ctx["sigmas"] for t in SIGMAS_TEST
+              if (r := artifacts.results(Cell(e, arch, sigma, 0), ctx["seeds"], t, ctx["n_bodies"], ctx["profile"]))]
+        if xy:
+            ax.scatter(*zip(*xy), s=14, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch])
+            points += len(xy)
+    if not points:
+        raise MissingCells(f"ours against the paper: no evaluated cells of {', '.join(ctx['envs'])} at σ "
+                           f"{', '.join(map(str, ctx['sigmas']))} (python dmap.py reproduce --train ... fills them)")
+    top = max(c.get_offsets().max() for c in ax.collections) * 1.05
+    line = np.array([0.0, top])
+    ax.fill_between(line, (1 - NEAR_PAPER) * line, (1 + NEAR_PAPER) * line, color="k", alpha=0.08, lw=0,
+                    label=f"±{NEAR_PAPER:.0%}")
+    ax.plot(line, line, "k--", lw=0.6)
+    ax.set(xlim=(min(0, ax.get_xlim()[0]), top), ylim=(min(0, ax.get_ylim()[0]), top), xlabel="the paper's mean return",
+           ylabel="our mean return", title=f"Every cell with results ({points}), profile {ctx['profile']}")
+    legend(ax, fontsize=6, loc="upper left")
+    columns = [(e, sigma) for e in ENV_NAMES for sigma in SIGMAS_TRAIN]
+    rows = []
+    for label in PAIR_TABLES:
+        table = build_table(label, ctx["root"], ENV_NAMES, SIGMAS_TRAIN, ctx["seeds"], ctx["profile"],
+                            ctx["n_bodies"], compare_paper=True)
+        rows.append({(v["env"], v["sigma"]): v for v in table["verdicts"]})
+    colors = [[matplotlib_color(VERDICT_COLORS[row[c]["agreement"]]) for c in columns] for row in rows]
+    grid.imshow(colors, aspect="auto")
+    for i, row in enumerate(rows):
+        for j, c in enumerate(columns):
+            v = row[c]
+            grid.text(j, i, (ARCH_LABELS[v["paper"]] if v["paper"] else "=") + ("" if not v["n"] else "\n" + (
+                ARCH_LABELS[v["ours"]] if v["ours"] else "=")), ha="center", va="center", fontsize=5)
+    grid.set_xticks(range(len(columns)), [f"{ENV_LABELS[e].replace(' ', chr(10))}\nσ {sigma}" for e, sigma in columns],
+                    fontsize=5)
+    grid.set_yticks(range(len(rows)), [" vs ".join(ARCH_LABELS[a] for a in PAIR_TABLES[label][0]) for label in PAIR_TABLES],
+                    fontsize=6)
+    counts = {k: sum(v["agreement"] == k for row in rows for v in row.values()) for k in VERDICT_COLORS}
+    grid.set_title(f"The paper's verdicts (top) and ours (below; '=': no difference at p < {P_BOLD:g}):\n"
+                   + ", ".join(f"{k} {n}" for k, n in counts.items()) + " (green, red, grey)")
+    return fig
+
+
+def matplotlib_color(hex_color):
+    return tuple(int(hex_color[i:i + 2], 16) / 255 for i in (1, 3, 5))
+
+
 FIGURE_FUNCS = {"curves": fig_curves, "intensity": fig_intensity, "normalised": fig_normalised,
                 "attention": fig_attention, "umap": fig_umap, "limb_sweep": fig_limb_sweep,
-                "adaptation": fig_adaptation, "bodies": fig_bodies}
+                "adaptation": fig_adaptation, "bodies": fig_bodies, "paper": fig_paper}
 
 
 # =============================================================================================
