@@ -30,6 +30,9 @@ RUN if [ "$(dpkg --print-architecture)" != amd64 ]; then \
 # lock. Installed as root into the image's Python; the image runs as dmap.
 COPY requirements.txt requirements-lock.txt ./
 RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -r requirements.txt -c requirements-lock.txt
+# Where the CPU index cannot be reached, pip falls back to PyPI, whose torch for Linux x86_64 is
+# the multi-GB CUDA build: stop the build there, in one clear line.
+RUN python -c "import sys, torch; torch.version.cuda is None or sys.exit(f'torch {torch.__version__} is a CUDA build (CUDA {torch.version.cuda}): the CPU wheel index was not reached; see the README, Install')"
 
 # The repository, committed artifacts included (see .dockerignore), owned by dmap so that
 # reproduce --train can add cells; then run as dmap (uid 1000). The default command writes its

@@ -1969,6 +1969,10 @@ def test_dockerfile_runs_the_readmes_install_line():
     assert runs and all(f"\n{cmd}\n" in readme for cmd in runs)
     assert re.search(r"^FROM python:\d+\.\d+\.\d+-", dockerfile, re.M) and "PYTHONUNBUFFERED=1" in dockerfile
     assert re.search(r"^USER (?!root|0)", dockerfile, re.M)
+    check = next(line.split("RUN ", 1)[1] for line in dockerfile.splitlines() if "torch.version.cuda" in line)
+    assert check.startswith('python -c "') and "the CPU wheel index was not reached" in check
+    code = check[len('python -c "'):-1]
+    assert subprocess.run([sys.executable, "-c", code]).returncode == (0 if torch.version.cuda is None else 1)
 
 
 def test_committed_artifacts_stay_small():
