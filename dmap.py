@@ -2828,8 +2828,24 @@ EST_SHARED_CORES = 1.7
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
 
-def _train_cpu_s(cell, profile):
-    """Rough CPU seconds to train one trainable cell (rma: phase 2 only; its Oracle is a cell)."""
+def measured_train_s(root, profile):
+    """{(env, arch): the median wall time (s) of the cells of `profile` trained under root}, from
+    their meta.json: what a cell took, one thread each, two trainers on a 2-core machine."""
+    times = {}
+    for path in Path(root).glob("*/*/sigma*/seed*/meta.json"):
+        with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
+            meta = json.loads(path.read_text())
+            if meta["profile"] == profile and meta["wall_s"] > 0:
+                cell = Artifacts.cell_at(path.parent)
+                times.setdefault((cell.env, cell.arch), []).append(float(meta["wall_s"]))
+    return {key: float(np.median(v)) for key, v in times.items()}
+
+
+def _train_cpu_s(cell, profile, measured=None):
+    """CPU seconds to train one trainable cell (rma: phase 2 only; its Oracle is a cell): the
+    measured time of such cells where there is one (measured_train_s), else the cost model."""
+    if measured and (cell.env, cell.arch) in measured:
+        return measured[cell.env, cell.arch]
     budget, env_name = PROFILES[profile], cell.env
     if cell.arch == "rma":
         rma = RMA_PROFILES[profile]
@@ -2840,13 +2856,13 @@ def _train_cpu_s(cell, profile):
     return budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s * EST_SHARED_CORES)
 
 
-def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False):
+def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False, measured=None):
     """Rough CPU seconds to fill `cells`: evaluate each, and train the weights each one reads
     (dmap-ne: its dmap cell) and needs (rma: its Oracle), each such cell once and only where
-    `trained(cell)` says it is not trained yet."""
+    `trained(cell)` says it is not trained yet; `measured`: measured_train_s()."""
     eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
     to_train = {c.source for c in cells} | {c.needs for c in cells if c.needs is not None}
-    return len(cells) * eval_s + sum(_train_cpu_s(c, profile) for c in to_train if not trained(c))
+    return len(cells) * eval_s + sum(_train_cpu_s(c, profile, measured) for c in to_train if not trained(c))
 
 
 def fill_cell(root, cell, profile, n_bodies, train_missing=True, testset="ours", log=lambda *_: None):
@@ -3350,11 +3366,14 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing", "broken")}
     broken = {c: Artifacts(root).problem(c) for c in cells if before[c] == "broken"}
     missing = [c for c in cells if before[c] == "missing"]
+    measured = measured_train_s(root, profile)
+    priced = {(c.source.env, c.source.arch) for c in missing} & set(measured)
     cpu_h = estimate_cpu_s(missing, profile, n_bodies,
-                           trained=lambda c: Artifacts(root).trained(c, profile) is not None) / 3600
+                           trained=lambda c: Artifacts(root).trained(c, profile) is not None, measured=measured) / 3600
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
-        f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill)"
+        f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill"
+        + (f"; {len(priced)} (env, arch) priced from the wall times of trained cells" if priced else "") + ")"
         + (f", broken {counts['broken']} (listed at the end)" if broken else ""))
     todo = [c for c in cells if before[c] == "trained" or (train_missing and before[c] == "missing")]
     if todo and not train_missing and not os.access(root, os.W_OK):   # a read-only copy: tables only

@@ -1461,6 +1461,17 @@ def test_the_cpu_estimate_counts_each_untrained_dependency_once():
     dmap_s = dmap._train_cpu_s(cell("dmap"), "medium")
     assert est([cell("dmap"), cell("dmap-ne")]) == pytest.approx(2 * eval_s + dmap_s)
     assert est([cell("dmap-ne")], trained=lambda c: True) == pytest.approx(eval_s)
+    measured = {("hopper", "dmap"): 1234.0}                  # a trained cell's wall time prices its kind
+    assert est([cell("dmap")], measured=measured) == pytest.approx(eval_s + 1234.0)
+
+
+def test_measured_wall_times_price_the_missing_cells(tmp_path):
+    for seed, wall_s in ((0, 100.0), (1, 300.0), (2, 200.0)):
+        _stand_in_cell(tmp_path, dmap.Cell("hopper", "simple", 0.3, seed), "smoke")
+        meta = tmp_path / "hopper" / "simple" / "sigma0.3" / f"seed{seed}" / "meta.json"
+        meta.write_text(json.dumps(json.loads(meta.read_text()) | {"wall_s": wall_s}))
+    assert dmap.measured_train_s(tmp_path, "smoke") == {("hopper", "simple"): 200.0}
+    assert dmap.measured_train_s(tmp_path, "medium") == {}
 
 
 def test_reproduce_bad_input_is_one_clear_line(tmp_path):
