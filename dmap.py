@@ -60,13 +60,15 @@ ARCH_LABELS = {"simple": "Simple", "oracle": "Oracle", "tcn": "TCN", "rma": "RMA
                "dmap-ne": "DMAP-ne"}
 ENV_LABELS = {"ant": "Ant", "half_cheetah": "Half Cheetah", "walker": "Walker", "hopper": "Hopper"}
 TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
-# Budgets (the README's "Training, evaluation, the grid"); every value can be overridden by a flag of `train` (RMA_PROFILES' cannot).
+# Budgets (the README's "Training, evaluation, the grid"); every value can be overridden by a flag
+# of `train` (RMA_PROFILES' cannot).
 PROFILES = {
     "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2, "buffer_size": 4000,
               "log_every": 100, "checkpoint_every": 200},
     "quick": {"env_steps": 200_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 2000, "checkpoint_every": 10_000},
-    # Oracle on hopper sigma 0.3 stands at 200-600 k env steps and hops from ~700 k (README: "How the budget was chosen")
+    # Oracle on hopper sigma 0.3 stands at 200-600 k env steps and hops from ~700 k (the README's
+    # "History: how the budget was chosen")
     "medium": {"env_steps": 1_000_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
                "log_every": 10_000, "checkpoint_every": 50_000},
     "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2,
@@ -92,7 +94,8 @@ SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
 REPLAY_SIZE = {"ant": 1_000_000, "half_cheetah": 300_000, "walker": 300_000, "hopper": 300_000}
 PRIORITIZED = {"ant": False, "half_cheetah": True, "walker": True, "hopper": True}
 PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
-# RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors' code): rounds x episodes gathered by the student, epochs over the growing set.
+# RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors'
+# code): rounds x episodes gathered by the student, epochs over the growing set.
 RMA_HPARAMS = {"rma_lr": 1e-3, "rma_batch_size": 32}
 RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
                 "quick": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
@@ -456,7 +459,8 @@ def perturbed_mjcf(env_name, p):
     """The stock MJCF of env_name with morphology p applied: (XML text, vertical lift).
 
     The body is then moved vertically so that its lowest point sits where the stock body's
-    does: raised by leg lengthening (no body starts inside the floor) and lowered by shortening, so a short-legged body starts standing rather than falling,
+    does: raised by leg lengthening (no body starts inside the floor) and lowered by shortening,
+    so a short-legged body starts standing rather than falling,
     and "0.64 x its initial z" is measured on the body's own standing height.
     """
     p = check_morphology(env_name, p)
@@ -781,7 +785,8 @@ def load_testset(env_name, sigma, testset="ours"):
 
 # =============================================================================================
 # 4. Networks
-# Owns every actor and critic (paper §3, Appendix Table "Parameters of SAC"), the arch registry and the encoders' precision. Uses
+# Owns every actor and critic (paper §3, Appendix table "Parameters of SAC"), the arch registry
+# and the encoders' precision and conv. Uses
 # sections 1-2 and torch.
 # Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
 # =============================================================================================
@@ -1745,7 +1750,8 @@ class TrainConfig:
         unknown = set(given) - set(values)
         if unknown:
             only = {frozenset({"attention"}): " (attention applies to dmap only)",
-                    frozenset({"conv"}): f" (conv applies to {', '.join(ENCODER_ARCHS)} only)"}.get(frozenset(unknown), "")
+                    frozenset({"conv"}): f" (conv applies to {', '.join(ENCODER_ARCHS)} only)"
+                    }.get(frozenset(unknown), "")
             raise DmapError(f"unknown config keys {sorted(unknown)}{only}")
         return cls(**dataclasses.asdict(cell), profile=profile, **values | given)
 
@@ -2446,7 +2452,8 @@ def train_sac(cfg, d, status, device, threads, progress, log):
 
 
 def train_rma(cfg, root, d, status, device, threads, progress, log):
-    """RMA phase 2 (paper: "The morphology encoding can be regressed"): regress a TCN adapter onto the frozen Oracle's z(p), on histories
+    """RMA phase 2 (paper: "The morphology encoding can be regressed from experience"): regress a
+    TCN adapter onto the frozen Oracle's z(p), on histories
     the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first.
     Resumable like train_sac: a checkpoint after every round and on SIGINT/SIGTERM."""
     device = pick_device(device)
@@ -2525,7 +2532,8 @@ def _fit_adapter(actor, opt, data, cfg, stop):
 
 # =============================================================================================
 # 9. Evaluation and statistics
-# Owns the zero-shot evaluator, the eval files and mean +- SEM / the paired t-test (paper Appendix, "Performance summary").
+# Owns the zero-shot evaluator, the eval files and mean +- SEM / the paired t-test (paper
+# Appendix, "Performance summary"), and `verify`.
 # Uses sections 1-8.
 # =============================================================================================
 
@@ -2801,7 +2809,8 @@ def _reevaluate(args):
     sem = diff.std(ddof=1) / np.sqrt(len(diff)) if len(diff) > 1 else float("nan")
     written_on = (stored.get("machine") or {}).get("cpu_model", "a CPU not recorded")
     return ok, (f"{name}: written on {written_on}, re-evaluated here: mean difference {diff.mean():+.1f} ± "
-                f"{sem:.1f} over {len(bodies)} bodies, p = {p:.2g}: " + ("consistent" if ok else f"inconsistent ({path})"))
+                f"{sem:.1f} over {len(bodies)} bodies, p = {p:.2g}: "
+                + ("consistent" if ok else f"inconsistent ({path})"))
 
 
 # =============================================================================================
@@ -3854,8 +3863,8 @@ def fig_paper(ctx):
                 ARCH_LABELS[v["ours"]] if v["ours"] else "=")), ha="center", va="center", fontsize=5)
     grid.set_xticks(range(len(columns)), [f"{ENV_LABELS[e].replace(' ', chr(10))}\nσ {sigma}" for e, sigma in columns],
                     fontsize=5)
-    grid.set_yticks(range(len(rows)), [" vs ".join(ARCH_LABELS[a] for a in PAIR_TABLES[label][0]) for label in PAIR_TABLES],
-                    fontsize=6)
+    grid.set_yticks(range(len(rows)), [" vs ".join(ARCH_LABELS[a] for a in PAIR_TABLES[label][0])
+                                       for label in PAIR_TABLES], fontsize=6)
     counts = {k: sum(v["agreement"] == k for row in rows for v in row.values()) for k in VERDICT_COLORS}
     grid.set_title(f"The paper's verdicts (top) and ours (below; '=': no difference at p < {P_BOLD:g}):\n"
                    + ", ".join(f"{k} {n}" for k, n in counts.items()) + " (green, red, grey)")
@@ -3901,7 +3910,7 @@ MAX_LIST = 10_000   # seeds in one --seeds range: a typo like 0-1000000000 is an
 
 def _list(text, cast, allowed=None, what="value"):
     items = [x.strip() for x in text.split(",")]
-    if len(items) > 1 and not all(items):   # "0.3,,0.5": a typo, not a shorter list
+    if any(items) and not all(items):   # "0.3,,0.5": a typo, not a shorter list
         raise DmapError(f"empty item in the {what} list {text!r}")
     items = [x for x in items if x]
     out = []
@@ -4445,7 +4454,8 @@ def import_authors(repo_dir, commit, log=print):
             (run,) = json.loads(path.read_text()).values()   # one run per file
             cell = envs.setdefault(env_name, {}).setdefault(arch, {}).setdefault(train, {})
             for test_sigma in SIGMAS_TEST:
-                cell.setdefault(str(test_sigma), {})[seed] = np.round(run["results"][authors_folder(test_sigma)], 3).tolist()
+                returns = run["results"][authors_folder(test_sigma)]
+                cell.setdefault(str(test_sigma), {})[seed] = np.round(returns, 3).tolist()
     for env_name, archs in envs.items():   # seeds in ascending order, listed (Ant Oracle 0.5 has no seed 2)
         for arch, trains in archs.items():
             for train, tests in trains.items():
