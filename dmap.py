@@ -4293,8 +4293,10 @@ def describe(env_name):
 # =============================================================================================
 
 # The paper's published mean ± SEM (its Tables 1-8), typed in once as data for --compare-paper.
-# One row per (env, train sigma, test sigma); columns in ALL_ARCH_ORDER.
+# One row per (env, train sigma, test sigma); the columns are named by the header row, in the
+# paper's order.
 PAPER_RESULTS = """
+env        train test     rma      dmap   dmap-ne       tcn    oracle    simple
 ant          0.1 0.1   2138±16   2240±11   1966±18    932±45   2148±16   2164±17
 ant          0.1 0.3   1124±26   1105±26   1004±22    479±26   1078±27   1034±28
 ant          0.1 0.5    604±17    579±18    536±16    289±15    598±16    572±19
@@ -4378,9 +4380,11 @@ def paper_marks():
 def paper_results():
     """{(env, train sigma, test sigma, arch): (mean, sem)} of the paper."""
     out = {}
-    for line in PAPER_RESULTS.strip().splitlines():
+    header, *rows = PAPER_RESULTS.strip().splitlines()
+    archs = header.split()[3:]
+    for line in rows:
         env_name, train_sigma, test_sigma, *cells = line.split()
-        for arch, cell in zip(ALL_ARCH_ORDER, cells):
+        for arch, cell in zip(archs, cells, strict=True):
             mean, sem = cell.split("±")
             out[env_name, float(train_sigma), float(test_sigma), arch] = (float(mean), float(sem))
     return out
