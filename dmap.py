@@ -45,6 +45,7 @@ from torch.nn import functional as F
 
 T = 30                                  # history length (transitions), paper Appendix A.2
 SIGMAS_TRAIN = (0.1, 0.3, 0.5)          # training perturbation levels of the paper
+DEFAULT_SIGMA = 0.1                     # an env's, and `train`'s and `eval`'s, when none is given
 SIGMAS_TEST = (0.1, 0.3, 0.5, 0.7)      # test perturbation levels (IID and OOD)
 TESTSET_SIZE = 100                      # fixed held-out bodies per (env, sigma)
 MAX_EPISODE_STEPS = 1000
@@ -102,6 +103,7 @@ RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "
                 "medium": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
                 "paper": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000}}
 ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
+DEFAULT_ATTENTION = "formula"
 PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
 CONVS = ("conv1d", "banded")         # how a history encoder's fp32 conv stack runs (TemporalConv)
 ENCODER_ARCHS = ("tcn", "rma", "dmap")
@@ -111,7 +113,7 @@ ENCODER_ARCHS = ("tcn", "rma", "dmap")
 BF16_BY_DEFAULT = ("dmap", "tcn")
 # What a config written before a key existed meant (those cells were trained that way).
 LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
-                 "time_limit": "bootstrap", "attention": "formula", "precision": "fp32", "conv": "conv1d"}
+                 "time_limit": "bootstrap", "attention": DEFAULT_ATTENTION, "precision": "fp32", "conv": "conv1d"}
 NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not change the result
 
 
@@ -561,7 +563,7 @@ class MorphEnv:
     # Headless by design (DIRECT client); rgb_array renders on PyBullet's CPU renderer.
     metadata = {"render_modes": ["rgb_array"], "render_fps": 60}
 
-    def __init__(self, sigma=0.1, render_mode=None):
+    def __init__(self, sigma=DEFAULT_SIGMA, render_mode=None):
         self.sigma = check_sigma(sigma)
         super().__init__(render_mode=render_mode)
         self.robot = STOCK_ROBOTS[self.env_name][0]()
@@ -707,7 +709,7 @@ class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return self._obs(), reward, terminated, truncated, info
 
 
-def make_env(env_name, sigma=0.1, history=True, max_episode_steps=MAX_EPISODE_STEPS):
+def make_env(env_name, sigma=DEFAULT_SIGMA, history=True, max_episode_steps=MAX_EPISODE_STEPS):
     """The registered env (1000-step limit), wrapped to give (s_t, a_{t-1}, H(t)) if history."""
     env = gym.make(GYM_IDS[check_env_name(env_name)], sigma=check_sigma(sigma),
                    max_episode_steps=max_episode_steps)
@@ -1109,7 +1111,7 @@ class DMAPActor(nn.Module):
     """
     inputs = ("state", "prev_action", "history")
 
-    def __init__(self, n_s, n_a, n_p, attention="formula", precision="fp32", conv="conv1d"):
+    def __init__(self, n_s, n_a, n_p, attention=DEFAULT_ATTENTION, precision="fp32", conv="conv1d"):
         super().__init__()
         self.n_a, self.released = n_a, check_choice("attention", attention, ATTENTIONS) == "released"
         self.precision = check_choice("precision", precision, PRECISIONS)
@@ -1188,7 +1190,7 @@ def env_dims(env_name):
     return len(STATE_NAMES[env_name]), len(ACTION_NAMES[env_name]), len(MORPHOLOGY_NAMES[env_name])
 
 
-def build_nets(arch, env_name, attention="formula", precision="fp32", conv="conv1d"):
+def build_nets(arch, env_name, attention=DEFAULT_ATTENTION, precision="fp32", conv="conv1d"):
     """(actor, critic) of an arch; `attention` is DMAP's option (the formula or the released code),
     `precision` and `conv` those of the history encoder (the archs that have one)."""
     actor_cls, critic_cls = ARCH_NETS[check_choice("arch", arch, ARCH_NETS)]
@@ -1741,7 +1743,7 @@ class TrainConfig:
         check_choice("profile", profile, PROFILES)
         values = {"buffer_size": REPLAY_SIZE[cell.env], "prioritized": PRIORITIZED[cell.env], **SAC_HPARAMS,
                   **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if cell.arch == "rma" else {}),
-                  **({"attention": "formula"} if cell.arch == "dmap" else {}),
+                  **({"attention": DEFAULT_ATTENTION} if cell.arch == "dmap" else {}),
                   **({"conv": default_conv(cell.arch, device)} if cell.arch in ENCODER_ARCHS else {}),
                   "precision": default_precision(cell.arch, device)}
         given = {k: v for k, v in overrides.items() if v is not None}
@@ -4013,7 +4015,7 @@ def _train_options(fn):
 @cli.command("train")
 @click.option("--env", "env_name", required=True, help=f"One of {', '.join(ENV_NAMES)}.")
 @click.option("--arch", required=True, help=f"One of {', '.join(TRAINABLE)}.")
-@click.option("--sigma", type=float, default=0.1, show_default=True, help="Training perturbation sigma.")
+@click.option("--sigma", type=float, default=DEFAULT_SIGMA, show_default=True, help="Training perturbation sigma.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @PROFILE_OPTION
 @_train_options
@@ -4035,7 +4037,7 @@ def _eval_options(fn):
     """The options `eval` and `ablate` share: one trained cell and where to test it."""
     for option in reversed([
             click.option("--env", "env_name", required=True, help=f"One of {', '.join(ENV_NAMES)}."),
-            click.option("--sigma", type=float, default=0.1, show_default=True, help="Training sigma."),
+            click.option("--sigma", type=float, default=DEFAULT_SIGMA, show_default=True, help="Training sigma."),
             click.option("--seed", type=int, default=0, show_default=True),
             click.option("--test-sigma", "test_sigmas", default=",".join(map(str, SIGMAS_TEST)), show_default=True),
             click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE,
