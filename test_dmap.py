@@ -1902,7 +1902,7 @@ def test_committed_cells_re_evaluate_to_their_stored_returns_on_the_cpu_that_eva
 
 
 def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_path):
-    cells = committed_cells()
+    cells = [d for d in committed_cells() if COMMITTED.cell_at(d).env == "hopper"]   # the copy below
     if not cells:
         pytest.skip("no trained cells are committed under artifacts/")
     shutil.copytree(dmap.ROOT / "artifacts" / "hopper", tmp_path / "hopper")
