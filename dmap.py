@@ -3856,7 +3856,8 @@ def fig_paper(ctx):
         table = build_table(label, ctx["root"], ENV_NAMES, SIGMAS_TRAIN, ctx["seeds"], ctx["profile"],
                             ctx["n_bodies"], compare_paper=True)
         rows.append({(v["env"], v["sigma"]): v for v in table["verdicts"]})
-    colors = [[matplotlib_color(VERDICT_COLORS[row[c]["agreement"]]) for c in columns] for row in rows]
+    from matplotlib.colors import to_rgb
+    colors = [[to_rgb(VERDICT_COLORS[row[c]["agreement"]]) for c in columns] for row in rows]
     grid.imshow(colors, aspect="auto")
     for i, row in enumerate(rows):
         for j, c in enumerate(columns):
@@ -3871,10 +3872,6 @@ def fig_paper(ctx):
     grid.set_title(f"The paper's verdicts (top) and ours (below; '=': no difference at p < {P_BOLD:g}):\n"
                    + ", ".join(f"{k} {n}" for k, n in counts.items()) + " (green, red, grey)")
     return fig
-
-
-def matplotlib_color(hex_color):
-    return tuple(int(hex_color[i:i + 2], 16) / 255 for i in (1, 3, 5))
 
 
 FIGURE_FUNCS = {"curves": fig_curves, "intensity": fig_intensity, "normalised": fig_normalised,
