@@ -2,10 +2,10 @@
 
 DMAP: a Distributed Morphological Attention Policy for Learning to Locomote with a
 Changing Body (Chiappa, Marin Vargas, Mathis, NeurIPS 2022). One file, read top to bottom:
-constants and config -> I/O helpers -> morphology, environments and the history H(t) ->
-networks -> SAC -> replay and env workers -> cells and artifacts -> training -> evaluation and
-statistics -> the reproduce grid -> tables -> figures -> CLI -> appendix (the paper's values,
-benchmarks).
+constants, profiles and the arch records -> I/O helpers -> the body records, morphology,
+environments and the history H(t) -> networks -> SAC -> replay and env workers -> cells and
+artifacts -> training -> evaluation and statistics -> the reproduce grid -> the paper's values and
+the tables -> figures -> CLI -> appendix (the authors' release, benchmarks).
 The README states every design decision the paper leaves open; `python dmap.py --help` lists the commands.
 """
 from __future__ import annotations
@@ -38,9 +38,9 @@ from torch.nn import functional as F
 
 
 # =============================================================================================
-# 1. Constants, profiles and the training config
-# Owns every fixed number of the paper and of the authors' SAC, the profiles, and the errors; uses nothing
-# else in this file.
+# 1. Constants, profiles and the archs
+# Owns every fixed number of the paper and of the authors' SAC, the profiles, the arch records
+# (ArchSpec) and the errors; uses nothing else in this file.
 # =============================================================================================
 
 T = 30                                  # history length (transitions), paper Appendix A.2
@@ -56,11 +56,6 @@ TESTSET_DIR = ROOT / "artifacts" / "testsets"
 # Test bodies come from this entropy; training seeds are small integers, so the streams differ.
 TESTSET_ENTROPY = 0x444D41505F54455354534554535F3230  # "DMAP_TESTSETS_20"
 MORPH_STREAM = 1  # spawn key of an env's morphology RNG, apart from the stock joint-noise RNG
-ARCHS = ("simple", "oracle", "tcn", "rma", "dmap", "dmap-ne")
-ARCH_LABELS = {"simple": "Simple", "oracle": "Oracle", "tcn": "TCN", "rma": "RMA", "dmap": "DMAP",
-               "dmap-ne": "DMAP-ne"}
-ENV_LABELS = {"ant": "Ant", "half_cheetah": "Half Cheetah", "walker": "Walker", "hopper": "Hopper"}
-TRAINABLE = ("simple", "oracle", "tcn", "dmap", "rma")
 # Budgets (the README's "Training, evaluation, the grid"); every value can be overridden by a flag
 # of `train` (RMA_PROFILES' cannot).
 PROFILES = {
@@ -92,8 +87,6 @@ SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "ini
 SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
                "per_weights": ("buffer", "batch"), "time_limit": ("bootstrap", "terminal")}
 
-REPLAY_SIZE = {"ant": 1_000_000, "half_cheetah": 300_000, "walker": 300_000, "hopper": 300_000}
-PRIORITIZED = {"ant": False, "half_cheetah": True, "walker": True, "hopper": True}
 PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
 # RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors'
 # code): rounds x episodes gathered by the student, epochs over the growing set.
@@ -106,11 +99,50 @@ ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the au
 DEFAULT_ATTENTION = "formula"
 PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
 CONVS = ("conv1d", "banded")         # how a history encoder's fp32 conv stack runs (TemporalConv)
-ENCODER_ARCHS = ("tcn", "rma", "dmap")
-# bf16 by default where `bench --what update` measured a gain (interleaved, quiet machine: dmap
-# 1.84x hopper, 2.02x ant; tcn 1.25x, 1.21x). RMA's phase 2 fits its adapter on batches of
-# rma_batch_size (32), below BF16_MIN_BATCH, so bf16 would change nothing there: it stays fp32.
-BF16_BY_DEFAULT = ("dmap", "tcn")
+
+
+@dataclasses.dataclass(frozen=True)
+class ArchSpec:
+    """One policy of the paper (its Section 4): everything the file decides per arch. Adding an
+    arch is one record here plus its nets (ARCH_NETS)."""
+    label: str                  # the paper's name, in tables and legends
+    color: str                  # in every figure
+    column: int                 # its column in the paper's tables, left to right
+    encoder: bool = False       # reads H(t) through a TemporalConv: `precision` and `conv` apply
+    # bf16 by default where `bench --what update` measured a gain (interleaved, quiet machine:
+    # dmap 1.84x hopper, 2.02x ant; tcn 1.25x, 1.21x)
+    bf16: bool = False
+    banded: bool = False        # fp32 conv as banded GEMMs by default where bf16 is not native (default_conv)
+    attention: bool = False     # has DMAP's K, whose computation is an option (ATTENTIONS)
+    weights_of: str = None      # never trained: evaluated with this arch's weights (ablate: encoding zeroed)
+    ablate: bool = False
+    needs: str = None           # its training starts from this arch's cell of the same key
+    phase2: bool = False        # trained by RMA's phase 2 (RMA_HPARAMS), not by SAC
+    # seconds per gradient update (batch 256, one thread) on hopper and on ant (18 and 36 history
+    # channels), measured on this project's 2-core machine (`bench --what update`); other bodies
+    # are priced by their channel count in between (_train_cpu_s). Estimates only.
+    update_s: tuple = None
+
+    @property
+    def trainable(self):
+        return self.weights_of is None
+
+
+# RMA's phase 2 fits its adapter on batches of rma_batch_size (32), below BF16_MIN_BATCH, so bf16
+# would change nothing there: it stays fp32. DMAP-ne is DMAP's actor with its encoding ablated.
+ARCH = {
+    "simple": ArchSpec("Simple", "#7f7f7f", 5, update_s=(0.009, 0.011)),
+    "oracle": ArchSpec("Oracle", "#1f77b4", 4, update_s=(0.010, 0.012)),
+    "tcn": ArchSpec("TCN", "#ff7f0e", 3, encoder=True, bf16=True, update_s=(0.012, 0.016)),
+    "rma": ArchSpec("RMA", "#9467bd", 0, encoder=True, needs="oracle", phase2=True),
+    "dmap": ArchSpec("DMAP", "#2ca02c", 1, encoder=True, bf16=True, banded=True, attention=True,
+                     update_s=(0.040, 0.080)),
+    "dmap-ne": ArchSpec("DMAP-ne", "#98df8a", 2, weights_of="dmap", ablate=True),
+}
+ARCHS = tuple(ARCH)
+TRAINABLE = tuple(a for a, spec in ARCH.items() if spec.trainable)
+ENCODER_ARCHS = tuple(a for a, spec in ARCH.items() if spec.encoder)
+PAPER_ARCH_ORDER = tuple(sorted(ARCH, key=lambda a: ARCH[a].column))   # the paper's column order
 # What a config written before a key existed meant (those cells were trained that way).
 LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
                  "time_limit": "bootstrap", "attention": DEFAULT_ATTENTION, "precision": "fp32", "conv": "conv1d"}
@@ -219,92 +251,104 @@ with _quiet_stdout():
     from pybullet_envs_gymnasium import robot_locomotors as stock_robots  # noqa: E402
 
 
-# Each parameter: (name, kind, geoms). "thickness" scales the capsule/sphere radius of the
-# geoms by (1+p); "length" scales each geom's segment by (1+p) about its body's joint, and
-# moves what hangs from the segment (child bodies, other geoms of the body) with it.
-# Order = the paper's Table "Perturbation parameters": thickness first, then length. The Ant's
-# legs carry ant.xml's names, which do not match where they sit on a body rewarded for +x:
-# front_right is at (-0.2, +0.2), rear left; left_back rear right; right_back front right.
-MORPHOLOGY = {
-    "ant": (
-        ("torso_thickness", "thickness", ("torso_geom",)),
-        ("front_left_leg_thickness", "thickness", ("aux_1_geom", "left_leg_geom", "left_ankle_geom")),
-        ("front_right_leg_thickness", "thickness", ("aux_2_geom", "right_leg_geom", "right_ankle_geom")),
-        ("back_left_leg_thickness", "thickness", ("aux_3_geom", "back_leg_geom", "third_ankle_geom")),
-        ("back_right_leg_thickness", "thickness",
-         ("aux_4_geom", "rightback_leg_geom", "fourth_ankle_geom")),
-        ("front_left_leg_length", "length", ("left_leg_geom", "left_ankle_geom")),
-        ("front_right_leg_length", "length", ("right_leg_geom", "right_ankle_geom")),
-        ("back_left_leg_length", "length", ("back_leg_geom", "third_ankle_geom")),
-        ("back_right_leg_length", "length", ("rightback_leg_geom", "fourth_ankle_geom")),
-    ),
-    "half_cheetah": (
-        ("head_thickness", "thickness", ("head",)),
-        ("torso_thickness", "thickness", ("torso",)),
-        ("back_leg_thickness", "thickness", ("bthigh", "bshin", "bfoot")),
-        ("front_leg_thickness", "thickness", ("fthigh", "fshin", "ffoot")),
-        ("torso_length", "length", ("torso",)),
-        ("back_leg_length", "length", ("bthigh", "bshin", "bfoot")),
-        ("front_leg_length", "length", ("fthigh", "fshin", "ffoot")),
-    ),
-    "walker": (  # one parameter drives the left and the right limb alike
-        ("torso_thickness", "thickness", ("torso_geom",)),
-        ("leg_thickness", "thickness", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
-        ("foot_thickness", "thickness", ("foot_geom", "foot_left_geom")),
-        ("leg_length", "length", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
-        ("foot_length", "length", ("foot_geom", "foot_left_geom")),
-    ),
-    "hopper": (
-        ("torso_thickness", "thickness", ("torso_geom",)),
-        ("leg_thickness", "thickness", ("thigh_geom", "leg_geom")),
-        ("foot_thickness", "thickness", ("foot_geom",)),
-        ("leg_length", "length", ("thigh_geom", "leg_geom")),
-        ("foot_length", "length", ("foot_geom",)),
-    ),
+_BASE_STATE = ("elevation", "sin_alpha", "cos_alpha", "v_x", "v_y", "v_z", "roll", "pitch")
+
+
+def _state_names(joints, contacts):
+    """Observation channel names in vector order (paper Table "State and action components"):
+    the base, each joint's angle and velocity, each foot's contact; the heatmaps label K with them."""
+    return _BASE_STATE + tuple(f"{j}_{q}" for j in joints for q in ("angle", "velocity")) + contacts
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvSpec:
+    """One body of the paper (its Section 4.1): everything the file decides per body. Adding a body
+    is one record in ENV plus its two classes (a MorphRobot and a MorphEnv, below)."""
+    label: str
+    key: int                 # fixed for good: the spawn key of its test bodies, so records may be reordered
+    stock_id: str            # the stock PyBullet env whose robot and reward it perturbs
+    gym_id: str              # ours, registered with gymnasium
+    xml: str                 # the stock MJCF, in pybullet_data
+    # The perturbation parameters p, each (name, kind, geoms). "thickness" scales the
+    # capsule/sphere radius of the geoms by (1+p); "length" scales each geom's segment by (1+p)
+    # about its body's joint, and moves what hangs from the segment (child bodies, other geoms of
+    # the body) with it. Order = the paper's Table "Perturbation parameters": thickness first.
+    morphology: tuple
+    state_names: tuple
+    action_names: tuple      # = the joints, in the action vector's order
+    replay_size: int = 300_000
+    prioritized: bool = True  # PER, as the paper has it for all but the Ant
+
+    @property
+    def names(self):
+        return tuple(name for name, _, _ in self.morphology)
+
+    @property
+    def dims(self):
+        """(N_S, N_A, N_M): state channels, actions, morphology parameters."""
+        return len(self.state_names), len(self.action_names), len(self.morphology)
+
+
+_ANT_JOINTS = ("front_left_hip", "front_left_ankle", "front_right_hip", "front_right_ankle",
+               "back_left_hip", "back_left_ankle", "back_right_hip", "back_right_ankle")
+_CHEETAH_JOINTS = ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot")
+_WALKER_JOINTS = ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left")
+# The Ant's legs carry ant.xml's names, which do not match where they sit on a body rewarded for
+# +x: front_right is at (-0.2, +0.2), rear left; left_back rear right; right_back front right.
+ENV = {
+    "ant": EnvSpec(
+        "Ant", 0, "AntBulletEnv-v0", "dmap/AntMorph-v0", "ant.xml", (
+            ("torso_thickness", "thickness", ("torso_geom",)),
+            ("front_left_leg_thickness", "thickness", ("aux_1_geom", "left_leg_geom", "left_ankle_geom")),
+            ("front_right_leg_thickness", "thickness", ("aux_2_geom", "right_leg_geom", "right_ankle_geom")),
+            ("back_left_leg_thickness", "thickness", ("aux_3_geom", "back_leg_geom", "third_ankle_geom")),
+            ("back_right_leg_thickness", "thickness",
+             ("aux_4_geom", "rightback_leg_geom", "fourth_ankle_geom")),
+            ("front_left_leg_length", "length", ("left_leg_geom", "left_ankle_geom")),
+            ("front_right_leg_length", "length", ("right_leg_geom", "right_ankle_geom")),
+            ("back_left_leg_length", "length", ("back_leg_geom", "third_ankle_geom")),
+            ("back_right_leg_length", "length", ("rightback_leg_geom", "fourth_ankle_geom")),
+        ), _state_names(_ANT_JOINTS, ("front_left_foot_contact", "front_right_foot_contact",
+                                      "back_left_foot_contact", "back_right_foot_contact")),
+        _ANT_JOINTS, replay_size=1_000_000, prioritized=False),
+    "half_cheetah": EnvSpec(
+        "Half Cheetah", 1, "HalfCheetahBulletEnv-v0", "dmap/HalfCheetahMorph-v0", "half_cheetah.xml", (
+            ("head_thickness", "thickness", ("head",)),
+            ("torso_thickness", "thickness", ("torso",)),
+            ("back_leg_thickness", "thickness", ("bthigh", "bshin", "bfoot")),
+            ("front_leg_thickness", "thickness", ("fthigh", "fshin", "ffoot")),
+            ("torso_length", "length", ("torso",)),
+            ("back_leg_length", "length", ("bthigh", "bshin", "bfoot")),
+            ("front_leg_length", "length", ("fthigh", "fshin", "ffoot")),
+        ), _state_names(_CHEETAH_JOINTS, tuple(f"{part}_contact" for part in
+                                               ("ffoot", "fshin", "fthigh", "bfoot", "bshin", "bthigh"))),
+        _CHEETAH_JOINTS),
+    "walker": EnvSpec(  # one parameter drives the left and the right limb alike
+        "Walker", 2, "Walker2DBulletEnv-v0", "dmap/WalkerMorph-v0", "walker2d.xml", (
+            ("torso_thickness", "thickness", ("torso_geom",)),
+            ("leg_thickness", "thickness", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
+            ("foot_thickness", "thickness", ("foot_geom", "foot_left_geom")),
+            ("leg_length", "length", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
+            ("foot_length", "length", ("foot_geom", "foot_left_geom")),
+        ), _state_names(_WALKER_JOINTS, ("foot_contact", "foot_left_contact")), _WALKER_JOINTS),
+    "hopper": EnvSpec(
+        "Hopper", 3, "HopperBulletEnv-v0", "dmap/HopperMorph-v0", "hopper.xml", (
+            ("torso_thickness", "thickness", ("torso_geom",)),
+            ("leg_thickness", "thickness", ("thigh_geom", "leg_geom")),
+            ("foot_thickness", "thickness", ("foot_geom",)),
+            ("leg_length", "length", ("thigh_geom", "leg_geom")),
+            ("foot_length", "length", ("foot_geom",)),
+        ), _state_names(("thigh", "leg", "foot"), ("foot_contact",)), ("thigh", "leg", "foot")),
 }
-MORPHOLOGY_NAMES = {env: tuple(name for name, _, _ in group) for env, group in MORPHOLOGY.items()}
+ENV_NAMES = tuple(ENV)
 # HalfCheetah at sigma >= 0.5: very light limbs let the simulator "fly" (paper Appendix A.3).
 CHEETAH_LIMB_FLOOR, CHEETAH_CLIP_FROM_SIGMA = -0.3, 0.5
 CHEETAH_LIMBS = ("back_leg_thickness", "front_leg_thickness", "back_leg_length", "front_leg_length")
 LENGTH_FLOOR = 0.01  # p = -1 on a length leaves a 1 % stub: an amputated limb, a valid body
 
-ENV_NAMES = tuple(MORPHOLOGY)
-STOCK_IDS = {"ant": "AntBulletEnv-v0", "half_cheetah": "HalfCheetahBulletEnv-v0",
-             "walker": "Walker2DBulletEnv-v0", "hopper": "HopperBulletEnv-v0"}
-GYM_IDS = {"ant": "dmap/AntMorph-v0", "half_cheetah": "dmap/HalfCheetahMorph-v0",
-           "walker": "dmap/WalkerMorph-v0", "hopper": "dmap/HopperMorph-v0"}
-# Observation and action channel names, in vector order (paper Table "State and action
-# components"); the attention heatmaps label K's rows and columns with them.
-_BASE_STATE = ("elevation", "sin_alpha", "cos_alpha", "v_x", "v_y", "v_z", "roll", "pitch")
-
-
-def _joint_channels(joints):
-    return tuple(f"{j}_{q}" for j in joints for q in ("angle", "velocity"))
-
-
-STATE_NAMES = {
-    "ant": _BASE_STATE + _joint_channels(("front_left_hip", "front_left_ankle", "front_right_hip",
-                                          "front_right_ankle", "back_left_hip", "back_left_ankle",
-                                          "back_right_hip", "back_right_ankle"))
-    + ("front_left_foot_contact", "front_right_foot_contact", "back_left_foot_contact",
-       "back_right_foot_contact"),
-    "half_cheetah": _BASE_STATE + _joint_channels(("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"))
-    + tuple(f"{part}_contact" for part in ("ffoot", "fshin", "fthigh", "bfoot", "bshin", "bthigh")),
-    "walker": _BASE_STATE + _joint_channels(("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"))
-    + ("foot_contact", "foot_left_contact"),
-    "hopper": _BASE_STATE + _joint_channels(("thigh", "leg", "foot")) + ("foot_contact",),
-}
-ACTION_NAMES = {
-    "ant": ("front_left_hip", "front_left_ankle", "front_right_hip", "front_right_ankle",
-            "back_left_hip", "back_left_ankle", "back_right_hip", "back_right_ankle"),
-    "half_cheetah": ("bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"),
-    "walker": ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left"),
-    "hopper": ("thigh", "leg", "foot"),
-}
-
 
 def check_env_name(env_name):
-    if env_name not in MORPHOLOGY:
+    if env_name not in ENV:
         raise DmapError(f"unknown env {env_name!r}: choose one of {', '.join(ENV_NAMES)}")
     return env_name
 
@@ -317,14 +361,14 @@ def check_sigma(sigma):
 
 def check_morphology(env_name, p):
     """A morphology vector for `env_name`: the right length, finite, |p| <= 1, radii > 0."""
-    names = MORPHOLOGY_NAMES[env_name]
+    names = ENV[env_name].names
     p = np.asarray(p, dtype=np.float64)
     if p.shape != (len(names),):
         raise DmapError(f"{env_name} morphology needs {len(names)} values ({', '.join(names)}), "
                         f"got shape {p.shape}")
     if not np.all(np.isfinite(p)) or np.any(np.abs(p) > 1.0):
         raise DmapError(f"{env_name} morphology values must be finite and in [-1, 1], got {p.tolist()}")
-    thick = np.array([kind == "thickness" for _, kind, _ in MORPHOLOGY[env_name]])
+    thick = np.array([kind == "thickness" for _, kind, _ in ENV[env_name].morphology])
     if np.any(p[thick] <= -1.0):
         raise DmapError(f"{env_name} thickness must stay > -1 (a radius of zero is no body), "
                         f"got {p.tolist()}")
@@ -333,10 +377,10 @@ def check_morphology(env_name, p):
 
 def sample_morphology(env_name, sigma, rng, n=None):
     """Uniform in [-sigma, sigma] per parameter; HalfCheetah limbs clipped at -0.3 for sigma >= 0.5."""
-    size = len(MORPHOLOGY_NAMES[env_name]) if n is None else (n, len(MORPHOLOGY_NAMES[env_name]))
+    size = len(ENV[env_name].names) if n is None else (n, len(ENV[env_name].names))
     p = rng.uniform(-sigma, sigma, size=size)
     if env_name == "half_cheetah" and sigma >= CHEETAH_CLIP_FROM_SIGMA:
-        limbs = [MORPHOLOGY_NAMES[env_name].index(name) for name in CHEETAH_LIMBS]
+        limbs = [ENV[env_name].names.index(name) for name in CHEETAH_LIMBS]
         p[..., limbs] = np.maximum(p[..., limbs], CHEETAH_LIMB_FLOOR)
     return p
 
@@ -452,7 +496,7 @@ _STOCK_XML = {}
 
 def _stock_tree(env_name):
     if env_name not in _STOCK_XML:
-        path = Path(pybullet_data.getDataPath()) / "mjcf" / STOCK_ROBOTS[env_name][1]
+        path = Path(pybullet_data.getDataPath()) / "mjcf" / ENV[env_name].xml
         _STOCK_XML[env_name] = ET.parse(path)
     return _STOCK_XML[env_name]
 
@@ -475,7 +519,7 @@ def perturbed_mjcf(env_name, p):
     parent = {c: b for b in world.iter("body") for c in b}
     geoms = {g.get("name"): g for g in world.iter("geom")}
     stock_lowest = _lowest_point(root, is_global, degrees)
-    for (_, kind, names), value in zip(MORPHOLOGY[env_name], p):
+    for (_, kind, names), value in zip(ENV[env_name].morphology, p):
         for name in names:
             g = geoms[name]
             if kind == "thickness":
@@ -549,15 +593,11 @@ class HopperMorphRobot(MorphRobot, stock_robots.Hopper):
     walker_termination = True
 
 
-STOCK_ROBOTS = {"ant": (AntMorphRobot, "ant.xml"), "half_cheetah": (HalfCheetahMorphRobot, "half_cheetah.xml"),
-                "walker": (WalkerMorphRobot, "walker2d.xml"), "hopper": (HopperMorphRobot, "hopper.xml")}
-
-
 class MorphEnv:
     """Mixin over a stock PyBullet locomotion env: a new body, sampled or given, per episode.
 
     reset(seed, options={"morphology": p}) sets a body; without it p ~ U[-sigma, sigma].
-    info["morphology"] holds the applied p (order: MORPHOLOGY_NAMES[env_name]).
+    info["morphology"] holds the applied p (order: ENV[env_name].names).
     """
     env_name = None
     # Headless by design (DIRECT client); rgb_array renders on PyBullet's CPU renderer.
@@ -566,9 +606,9 @@ class MorphEnv:
     def __init__(self, sigma=DEFAULT_SIGMA, render_mode=None):
         self.sigma = check_sigma(sigma)
         super().__init__(render_mode=render_mode)
-        self.robot = STOCK_ROBOTS[self.env_name][0]()
+        self.robot = self.robot_class()
         self.robot.np_random = self.np_random
-        self.morphology = np.zeros(len(MORPHOLOGY_NAMES[self.env_name]))
+        self.morphology = np.zeros(len(ENV[self.env_name].names))
         self._morph_rng, self._lift = None, 0.0
 
     def reset(self, *, seed=None, options=None):
@@ -632,29 +672,28 @@ class MorphEnv:
 
 
 class AntMorphEnv(MorphEnv, stock_envs.AntBulletEnv):
-    env_name = "ant"
+    env_name, robot_class = "ant", AntMorphRobot
 
 
 class HalfCheetahMorphEnv(MorphEnv, stock_envs.HalfCheetahBulletEnv):
-    env_name = "half_cheetah"
+    env_name, robot_class = "half_cheetah", HalfCheetahMorphRobot
 
 
 class WalkerMorphEnv(MorphEnv, stock_envs.Walker2DBulletEnv):
-    env_name = "walker"
+    env_name, robot_class = "walker", WalkerMorphRobot
 
 
 class HopperMorphEnv(MorphEnv, stock_envs.HopperBulletEnv):
-    env_name = "hopper"
+    env_name, robot_class = "hopper", HopperMorphRobot
 
 
-ENV_CLASSES = {"ant": AntMorphEnv, "half_cheetah": HalfCheetahMorphEnv,
-               "walker": WalkerMorphEnv, "hopper": HopperMorphEnv}
-
-
+# Every MorphEnv subclass names its record; each is registered under its record's gym_id.
+ENV_CLASSES = {cls.env_name: cls for cls in MorphEnv.__subclasses__()}
+assert set(ENV_CLASSES) == set(ENV), "each ENV record needs its MorphEnv subclass, and each subclass a record"
 for _name, _cls in ENV_CLASSES.items():
-    if GYM_IDS[_name] not in gym.registry:
-        gym.register(GYM_IDS[_name], entry_point=_cls, max_episode_steps=MAX_EPISODE_STEPS,
-                     kwargs={"sigma": 0.1})
+    if ENV[_name].gym_id not in gym.registry:
+        gym.register(ENV[_name].gym_id, entry_point=_cls, max_episode_steps=MAX_EPISODE_STEPS,
+                     kwargs={"sigma": DEFAULT_SIGMA})
 
 
 # --- The history H(t) and the env a policy sees ------------------------------------------------
@@ -711,7 +750,7 @@ class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 def make_env(env_name, sigma=DEFAULT_SIGMA, history=True, max_episode_steps=MAX_EPISODE_STEPS):
     """The registered env (1000-step limit), wrapped to give (s_t, a_{t-1}, H(t)) if history."""
-    env = gym.make(GYM_IDS[check_env_name(env_name)], sigma=check_sigma(sigma),
+    env = gym.make(ENV[check_env_name(env_name)].gym_id, sigma=check_sigma(sigma),
                    max_episode_steps=max_episode_steps)
     return HistoryWrapper(env) if history else env
 
@@ -737,7 +776,7 @@ def _testset_checksum(env_name, sigma, names, bodies):
 def testset_text(env_name, sigma, bodies, provenance):
     """A test set file: a header (provenance: {"generator": ...} or {"source": {...}}, then the
     checksum), one body per line."""
-    names = MORPHOLOGY_NAMES[env_name]
+    names = ENV[env_name].names
     lines = ",\n".join("    " + json.dumps(b) for b in bodies)
     header = {"env": env_name, "sigma": sigma, "parameter_names": list(names), **provenance,
               "sha256": _testset_checksum(env_name, sigma, names, bodies)}
@@ -746,7 +785,7 @@ def testset_text(env_name, sigma, bodies, provenance):
 
 def make_testset(env_name, sigma):
     """100 bodies from a stream keyed by (env, sigma) under TESTSET_ENTROPY (no training seed)."""
-    key = (ENV_NAMES.index(env_name), SIGMAS_TEST.index(sigma))
+    key = (ENV[env_name].key, SIGMAS_TEST.index(sigma))
     rng = np.random.default_rng(np.random.SeedSequence(TESTSET_ENTROPY, spawn_key=key))
     bodies = np.round(sample_morphology(env_name, sigma, rng, n=TESTSET_SIZE), 6).tolist()
     return testset_text(env_name, sigma, bodies, {
@@ -755,15 +794,16 @@ def make_testset(env_name, sigma):
 
 
 def write_testsets(force=False):
-    """Generate every test set; refuses to replace existing files unless force."""
+    """Generate the missing test sets (a new body's), or with force every one. Each set has its
+    own stream (the body's key, sigma), so a new body leaves every other body's sets as they are."""
     paths = {(e, s): testset_path(e, s) for e in ENV_NAMES for s in SIGMAS_TEST}
-    existing = [str(p.relative_to(ROOT)) for p in paths.values() if p.exists()]
-    if existing and not force:
-        raise DmapError(f"{len(existing)} test set files exist (e.g. {existing[0]}); they are fixed "
-                        "for every result: pass --force to regenerate them anyway")
-    for (e, s), path in paths.items():
+    todo = {k: p for k, p in paths.items() if force or not p.exists()}
+    if not todo:
+        raise DmapError(f"all {len(paths)} test set files exist (e.g. {paths[ENV_NAMES[0], SIGMAS_TEST[0]].relative_to(ROOT)}); "
+                        "they are fixed for every result: pass --force to regenerate them anyway")
+    for (e, s), path in todo.items():
         write_atomic(path, make_testset(e, s))
-    return list(paths.values())
+    return list(todo.values())
 
 
 def load_testset(env_name, sigma, testset="ours"):
@@ -775,7 +815,7 @@ def load_testset(env_name, sigma, testset="ours"):
     try:
         data = json.loads(path.read_text())
         names, bodies = tuple(data["parameter_names"]), data["bodies"]
-        ok = (data["env"] == env_name and data["sigma"] == sigma and names == MORPHOLOGY_NAMES[env_name]
+        ok = (data["env"] == env_name and data["sigma"] == sigma and names == ENV[env_name].names
               and data["sha256"] == _testset_checksum(env_name, sigma, names, bodies))
     except (ValueError, KeyError, TypeError):
         ok = False
@@ -816,27 +856,24 @@ def native_bf16(device_type="cpu"):
 def default_precision(arch, device_type="cpu"):
     """bf16 for the archs whose bf16 encoder the bench measured faster, where the hardware has
     native bf16; fp32 elsewhere."""
-    return "bf16" if arch in BF16_BY_DEFAULT and native_bf16(device_type) else "fp32"
-
-
-# The fp32 conv stack as banded GEMMs, where `bench --what update` measured it faster on a CPU
-# without native bf16 (AMD EPYC, AVX2 only; the README has the numbers): DMAP's one-channel rows.
-# Where bf16 is native, fp32 cells are rare and the Conv1d stays (nothing measured slower).
-BANDED_FP32_ARCHS = ("dmap",)
+    return "bf16" if ARCH[arch].bf16 and native_bf16(device_type) else "fp32"
 
 
 def default_conv(arch, device_type="cpu"):
     """The conv setting a new cell of `arch` gets on this machine: a rule on the CPU's flags only
-    (never a timing), so the same command on the same machine trains the same numbers."""
-    fast = arch in BANDED_FP32_ARCHS and device_type == "cpu" and not native_bf16(device_type)
+    (never a timing), so the same command on the same machine trains the same numbers. Banded
+    GEMMs for the archs whose record says so (DMAP's one-channel rows: `bench --what update`
+    measured them faster on a CPU without native bf16, AMD EPYC with AVX2 only; the README has the
+    numbers). Where bf16 is native, fp32 cells are rare and the Conv1d stays."""
+    fast = ARCH[arch].banded and device_type == "cpu" and not native_bf16(device_type)
     return "banded" if fast else "conv1d"
 
 
 def precision_reason(arch, precision, device_type):
     """Why a run has this precision, for its log line."""
-    if arch not in ENCODER_ARCHS:
+    if not ARCH[arch].encoder:
         return "no history encoder to run in bf16"
-    if arch == "rma" and precision == "fp32":
+    if ARCH[arch].phase2 and precision == "fp32":
         return f"phase 2's batches of {RMA_HPARAMS['rma_batch_size']} are below bf16's {BF16_MIN_BATCH}"
     native = native_bf16(device_type)
     if precision == "bf16":
@@ -1186,17 +1223,13 @@ ARCH_NETS = {"simple": (SimpleActor, SimpleCritic), "oracle": (OracleActor, Orac
              "dmap": (DMAPActor, OracleCritic)}
 
 
-def env_dims(env_name):
-    return len(STATE_NAMES[env_name]), len(ACTION_NAMES[env_name]), len(MORPHOLOGY_NAMES[env_name])
-
-
 def build_nets(arch, env_name, attention=DEFAULT_ATTENTION, precision="fp32", conv="conv1d"):
     """(actor, critic) of an arch; `attention` is DMAP's option (the formula or the released code),
     `precision` and `conv` those of the history encoder (the archs that have one)."""
     actor_cls, critic_cls = ARCH_NETS[check_choice("arch", arch, ARCH_NETS)]
-    options = ({"attention": attention} if arch == "dmap" else {}) | \
-        ({"precision": precision, "conv": conv} if arch in ENCODER_ARCHS else {})
-    return actor_cls(*env_dims(env_name), **options), critic_cls(*env_dims(env_name))
+    options = ({"attention": attention} if ARCH[arch].attention else {}) | \
+        ({"precision": precision, "conv": conv} if ARCH[arch].encoder else {})
+    return actor_cls(*ENV[env_name].dims, **options), critic_cls(*ENV[env_name].dims)
 
 
 def n_params(module, trainable_only=False):
@@ -1251,7 +1284,7 @@ class SAC:
         self.actor, self.critic = (m.to(self.device) for m in build_nets(arch, env_name, **net_options))
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.log_alpha = torch.tensor(math.log(hp["initial_alpha"]), device=self.device, requires_grad=True)
-        self.target_entropy = -float(env_dims(env_name)[1])
+        self.target_entropy = -float(ENV[env_name].dims[1])
         trainable = [p for p in self.actor.parameters() if p.requires_grad]
         # fused: one kernel per step, not per tensor
         adam = functools.partial(torch.optim.Adam, lr=hp["lr"], eps=hp["adam_eps"], fused=True)
@@ -1320,7 +1353,7 @@ class SAC:
 
 def random_batch(env_name, batch_size, device="cpu", generator=None):
     """A batch of the right shapes (benchmarks and tests; training samples the replay buffer)."""
-    n_s, n_a, n_p = env_dims(env_name)
+    n_s, n_a, n_p = ENV[env_name].dims
     g = generator
 
     def obs():
@@ -1435,7 +1468,7 @@ class Replay:
     """
 
     def __init__(self, env_name, n_envs, capacity, prioritized, device="cpu", per_weights="buffer"):
-        n_s, n_a, n_p = env_dims(env_name)
+        n_s, n_a, n_p = ENV[env_name].dims
         self.per_weights = check_choice("per_weights", per_weights, SAC_CHOICES["per_weights"])
         self.n_s, self.n_envs, self.cap, self.device = n_s, n_envs, capacity // n_envs, torch.device(device)
         if self.cap <= 2 * T:
@@ -1621,6 +1654,17 @@ class Rollout:
 # =============================================================================================
 
 @dataclasses.dataclass(frozen=True)
+class Point:
+    """A grid point (env, arch, sigma): what a table's entry shows, over the cells of its seeds."""
+    env: str
+    arch: str
+    sigma: float
+
+    def seed(self, seed):
+        return Cell(self.env, self.arch, self.sigma, seed)
+
+
+@dataclasses.dataclass(frozen=True)
 class Cell:
     """One cached result: (env, arch, sigma, seed), validated, sigma a canonical float.
 
@@ -1647,12 +1691,23 @@ class Cell:
         return f"{self.env}/{self.arch}/sigma{self.sigma}/seed{self.seed}"
 
     @property
+    def point(self):
+        return Point(self.env, self.arch, self.sigma)
+
+    @property
     def source(self):
-        return dataclasses.replace(self, arch="dmap") if self.arch == "dmap-ne" else self
+        weights_of = ARCH[self.arch].weights_of
+        return dataclasses.replace(self, arch=weights_of) if weights_of else self
 
     @property
     def needs(self):
-        return dataclasses.replace(self, arch="oracle") if self.arch == "rma" else None
+        needs = ARCH[self.arch].needs
+        return dataclasses.replace(self, arch=needs) if needs else None
+
+    @property
+    def trains(self):
+        """The cells that filling this one trains, in order: the one it needs, then its weights'."""
+        return tuple(c for c in (self.needs, self.source) if c is not None)
 
 
 # --- A cell's training config and its files -------------------------------------------------
@@ -1673,7 +1728,8 @@ def check_positive(name, value, integer=True, at_most=None):
 
 def check_trainable(arch):
     if arch not in TRAINABLE:
-        hint = ": it is a DMAP cell evaluated by `python dmap.py ablate`" if arch == "dmap-ne" else ""
+        weights_of = ARCH[arch].weights_of if arch in ARCH else None
+        hint = f": it is a {ARCH[weights_of].label} cell evaluated by `python dmap.py ablate`" if weights_of else ""
         raise DmapError(f"arch {arch!r} cannot be trained{hint}; choose from {', '.join(TRAINABLE)}")
     return arch
 
@@ -1741,10 +1797,11 @@ class TrainConfig:
         run trains on) decides the default precision."""
         check_trainable(cell.arch)
         check_choice("profile", profile, PROFILES)
-        values = {"buffer_size": REPLAY_SIZE[cell.env], "prioritized": PRIORITIZED[cell.env], **SAC_HPARAMS,
-                  **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if cell.arch == "rma" else {}),
-                  **({"attention": DEFAULT_ATTENTION} if cell.arch == "dmap" else {}),
-                  **({"conv": default_conv(cell.arch, device)} if cell.arch in ENCODER_ARCHS else {}),
+        env, arch = ENV[cell.env], ARCH[cell.arch]
+        values = {"buffer_size": env.replay_size, "prioritized": env.prioritized, **SAC_HPARAMS,
+                  **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch.phase2 else {}),
+                  **({"attention": DEFAULT_ATTENTION} if arch.attention else {}),
+                  **({"conv": default_conv(cell.arch, device)} if arch.encoder else {}),
                   "precision": default_precision(cell.arch, device)}
         given = {k: v for k, v in overrides.items() if v is not None}
         if given.get("batch_size", values["batch_size"]) < BF16_MIN_BATCH:
@@ -1773,10 +1830,11 @@ class TrainConfig:
         for key, allowed in (SAC_CHOICES | {"attention": ATTENTIONS, "precision": PRECISIONS, "conv": CONVS}).items():
             if getattr(self, key) is not None:
                 check_choice(key, getattr(self, key), allowed)
-        if self.precision == "bf16" and self.arch not in BF16_BY_DEFAULT:
+        if self.precision == "bf16" and not ARCH[self.arch].bf16:
             why = (f"RMA phase 2 fits its adapter on batches of {self.rma_batch_size}, below bf16's {BF16_MIN_BATCH}"
-                   if self.arch == "rma" else "it has no history encoder")
-            raise DmapError(f"--precision bf16 applies to {' and '.join(BF16_BY_DEFAULT)}, not {self.arch}: {why}")
+                   if ARCH[self.arch].phase2 else "it has no history encoder")
+            raise DmapError(f"--precision bf16 applies to {' and '.join(a for a in ARCH if ARCH[a].bf16)}, "
+                            f"not {self.arch}: {why}")
         if self.precision == "bf16" and self.batch_size < BF16_MIN_BATCH:
             raise DmapError(f"--precision bf16 runs batches of at least {BF16_MIN_BATCH} in bf16; --batch-size "
                             f"{self.batch_size} would run fp32 while the config said bf16: use --precision fp32")
@@ -1878,15 +1936,42 @@ def run_meta(cfg, code, extra):
             "finished": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), **extra}
 
 
+CURVE_COLUMNS = ("env_step", "wall_s", "updates", "episodes", "train_return", "train_speed", "alpha",
+                 "critic_loss", "actor_loss")
+
+
+def curve_csv(rows):
+    """SAC rows have CURVE_COLUMNS; RMA phase 2 rows have their own (one per round)."""
+    columns = tuple(rows[0]) if rows else CURVE_COLUMNS
+    lines = [",".join(columns)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c])
+                                            for c in columns) for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def read_curve(path):
+    """curve.csv (SAC or RMA phase 2) as a structured array; a truncated or edited file is one
+    clear error."""
+    try:
+        curve = np.genfromtxt(path, delimiter=",", names=True, invalid_raise=True)
+        if curve.dtype.names is None or not {"env_step", "round"} & set(curve.dtype.names):
+            raise ValueError("neither an env_step nor a round column")
+        return np.atleast_1d(curve)
+    except (OSError, ValueError) as e:   # numpy's first line says only "Some errors were detected !"
+        lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+        detail = next((line for line in lines if line.startswith("Line #")), lines[0] if lines else type(e).__name__)
+        raise DmapError(f"{path} is corrupt ({detail}): it is rewritten by training; retrain "
+                        "the cell with --force, or restore it from git") from None
+
+
 def finish_cell(d, cfg, actor, run, device, threads, **extra):
     """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done);
     run: the RunState of section 8."""
-    sha = save_torch_atomic(d / "policy.pt", {"config": cfg.as_dict(), "actor": actor.state_dict()})
-    write_atomic(d / "config.json", json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
-    write_atomic(d / "curve.csv", curve_csv(run.curve))
+    sha = save_torch_atomic(d / Artifacts.POLICY, {"config": cfg.as_dict(), "actor": actor.state_dict()})
+    write_atomic(d / Artifacts.CONFIG, json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
+    write_atomic(d / Artifacts.CURVE, curve_csv(run.curve))
     meta = run_meta(cfg, run.code, {"env_steps": run.step, "updates": run.updates, "wall_s": round(run.wall_s, 1),
                                     "device": device, "threads": threads, "policy_sha256": sha, **extra})
-    write_atomic(d / "meta.json", json.dumps(meta, indent=2) + "\n")
+    write_atomic(d / Artifacts.META, json.dumps(meta, indent=2) + "\n")
 
 
 _WEIGHTS_CELL = {}   # policy sha256 -> the (env, arch, sigma, seed) its config names
@@ -1898,29 +1983,29 @@ def check_policy_file(d, load=False):
     be evaluated under this one's name); returns meta.json and the loaded policy (of the bytes
     checked, not the file read again: a retrain may replace it in between) when `load`."""
     d = Path(d)
-    meta = read_json(d / "meta.json", "retrain the cell with --force")
+    meta = read_json(d / Artifacts.META, "retrain the cell with --force")
     try:
-        data = (d / "policy.pt").read_bytes()
+        data = (d / Artifacts.POLICY).read_bytes()
         ok = hashlib.sha256(data).hexdigest() == meta["policy_sha256"]
     except (OSError, KeyError, TypeError):
         ok = False
     if not ok:
-        raise DmapError(f"{d / 'policy.pt'} is missing, corrupt or does not match meta.json: retrain "
+        raise DmapError(f"{d / Artifacts.POLICY} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
-    state = _torch_load(d / "policy.pt", data, POLICY_FIX) if load else None
+    state = _torch_load(d / Artifacts.POLICY, data, POLICY_FIX) if load else None
     try:
         here = Artifacts.cell_at(d)
     except DmapError:   # a cell directory copied elsewhere has no name to compare
         return meta, state
     if meta["policy_sha256"] not in _WEIGHTS_CELL:   # the same bytes hold the same cell: load them once
-        loaded = state if state is not None else _torch_load(d / "policy.pt", data, POLICY_FIX)
+        loaded = state if state is not None else _torch_load(d / Artifacts.POLICY, data, POLICY_FIX)
         cfg = loaded.get("config") if isinstance(loaded, dict) else None
         _WEIGHTS_CELL[meta["policy_sha256"]] = tuple(cfg.get(k) for k in ("env", "arch", "sigma", "seed")) \
             if isinstance(cfg, dict) else None
     theirs = _WEIGHTS_CELL[meta["policy_sha256"]]
     if theirs != (here.env, here.arch, here.sigma, here.seed):
         shown = "/".join(map(str, theirs)) if theirs else "no cell's"
-        raise DmapError(f"{d / 'policy.pt'} holds the weights of {shown}, not of {here.label}: it was "
+        raise DmapError(f"{d / Artifacts.POLICY} holds the weights of {shown}, not of {here.label}: it was "
                         "copied or moved here; put it back or retrain the cell with --force")
     return meta, state
 
@@ -1928,7 +2013,7 @@ def check_policy_file(d, load=False):
 def load_policy(d):
     """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
     d = Path(d)
-    for name in ("policy.pt", "meta.json"):
+    for name in (Artifacts.POLICY, Artifacts.META):
         if not (d / name).exists():
             raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
     _, state = check_policy_file(d, load=True)
@@ -1983,6 +2068,13 @@ class Artifacts:
     when a cell counts as trained (with which config and profile, intact) or evaluated (on
     which test set and body count)."""
 
+    # A cell's files: this is the only place that spells their names. meta.json is written last (it
+    # marks the cell done) and removed first.
+    META, POLICY, CONFIG, CURVE, CHECKPOINT = "meta.json", "policy.pt", "config.json", "curve.csv", "checkpoint.pt"
+    FILES = (META, POLICY, CONFIG, CURVE, CHECKPOINT)
+    EVALS = "eval_sigma*.json"   # and each eval file's name, eval_path's:
+    EVAL_NAME = re.compile(rf"eval_sigma([0-9.]+)(?:_bodies(\d+))?(?:_({'|'.join(TESTSETS)}))?\.json")
+
     def __init__(self, root):
         self.root = Path(root)
 
@@ -2009,34 +2101,34 @@ class Artifacts:
     def status(self, cfg):
         """'done', 'resume' or 'new' for training cfg's cell; a stored config that differs is refused."""
         d = self.dir(cfg.cell)
-        for name, stored in (("config.json", d / "config.json"), ("checkpoint.pt", d / "checkpoint.pt")):
+        for name, stored in ((Artifacts.CONFIG, d / Artifacts.CONFIG), (Artifacts.CHECKPOINT, d / Artifacts.CHECKPOINT)):
             if not stored.exists():
                 continue
-            old = read_json(stored, "retrain the cell with --force") if name == "config.json" \
+            old = read_json(stored, "retrain the cell with --force") if name == Artifacts.CONFIG \
                 else _torch_load(stored)["config"]
             wanted = cfg.as_dict()
             diff = config_diff(old, wanted)
             if diff:
                 shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
                 raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
-            if name == "config.json" and (d / "meta.json").exists():
+            if name == Artifacts.CONFIG and (d / Artifacts.META).exists():
                 self.intact(cfg.cell)
                 return "done"
-        return "resume" if (d / "checkpoint.pt").exists() else "new"
+        return "resume" if (d / Artifacts.CHECKPOINT).exists() else "new"
 
     def retrain(self, cfg):
         """--force: 'resume' an unfinished run of exactly cfg (a forced run that was stopped:
         the same command resumes it); else remove the cell's weights, curve, checkpoint and eval
         files (meta.json first: it marks the cell done) and start 'new'."""
         d = self.dir(cfg.cell)
-        checkpoint = d / "checkpoint.pt"
-        if checkpoint.exists() and not (d / "meta.json").exists():
+        checkpoint = d / Artifacts.CHECKPOINT
+        if checkpoint.exists() and not (d / Artifacts.META).exists():
             with contextlib.suppress(DmapError):   # a corrupt checkpoint is discarded below
                 if not config_diff(_torch_load(checkpoint)["config"], cfg.as_dict()):
                     return "resume"
-        for name in ("meta.json", "policy.pt", "config.json", "curve.csv", "checkpoint.pt"):
+        for name in self.FILES:
             (d / name).unlink(missing_ok=True)
-        for path in d.glob("eval_sigma*.json"):
+        for path in d.glob(self.EVALS):
             path.unlink()
         return "new"
 
@@ -2061,7 +2153,7 @@ class Artifacts:
                     break
             f.close()
             d.mkdir(parents=True, exist_ok=True)
-        for leftover in d.glob(".checkpoint.pt.*.tmp"):   # from a trainer killed mid-write (SIGKILL): ~300 MB
+        for leftover in d.glob(f".{Artifacts.CHECKPOINT}.*.tmp"):   # from a trainer killed mid-write (SIGKILL): ~300 MB
             leftover.unlink(missing_ok=True)              # (only trainers, holding this lock, write them)
         with f:
             try:
@@ -2080,9 +2172,9 @@ class Artifacts:
         is wrong."""
         d = self.dir(cell.source)
         meta, _ = check_policy_file(d)
-        config = read_json(d / "config.json", "retrain the cell with --force")
-        check_config_types(d / "config.json", config)
-        oracle = self.dir(cell.source.needs) / "meta.json" if cell.source.arch == "rma" else None
+        config = read_json(d / Artifacts.CONFIG, "retrain the cell with --force")
+        check_config_types(d / Artifacts.CONFIG, config)
+        oracle = self.dir(cell.source.needs) / Artifacts.META if cell.source.needs else None
         if oracle is not None and oracle.exists() and "oracle_policy_sha256" in meta and \
                 read_json(oracle, "retrain that cell with --force").get("policy_sha256") != meta["oracle_policy_sha256"]:
             raise DmapError(f"{d} was distilled from an Oracle that has since been retrained ({oracle.parent}): "
@@ -2092,7 +2184,7 @@ class Artifacts:
     def problem(self, cell):
         """Why the trained weights `cell` evaluates cannot be used (corrupt, another cell's, a stale
         RMA cell); None when they are intact or not trained (no meta.json, which marks them done)."""
-        if not (self.dir(cell.source) / "meta.json").exists():
+        if not (self.dir(cell.source) / Artifacts.META).exists():
             return None
         try:
             self.intact(cell)
@@ -2119,29 +2211,42 @@ class Artifacts:
         a cell must be retrained for another config is status()'s question, not this one."""
         return None if self.meta(cell, profile) is None else self.dir(cell.source)
 
-    def results(self, cell, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None, field="returns",
+    def results(self, point, seeds, test_sigma, n_bodies=TESTSET_SIZE, profile=None, field="returns",
                 testset="ours"):
-        """{seed: per-body `field` (returns, speeds, ...)} of the given seeds of cell's (env, arch,
-        sigma) that were evaluated on the first n_bodies bodies of `testset`, from the policy now
-        in the cell (an eval of weights since retrained does not count), trained with `profile`'s
-        config when given: a table never mixes budgets."""
+        """{seed: per-body `field` (returns, speeds, ...)} of the given seeds of a Point that were
+        evaluated on the first n_bodies bodies of `testset`, from the policy now in the cell (an
+        eval of weights since retrained does not count), trained with `profile`'s config when
+        given: a table never mixes budgets."""
         found = {}
         for seed in seeds:
-            c = dataclasses.replace(cell, seed=seed)
-            path = self.eval_path(c, test_sigma, n_bodies, testset)
-            if path.exists() and (meta := self.meta(c, profile)) is not None:
-                with contextlib.suppress(DmapError):   # unusable: not evaluated (the grid evaluates it again)
-                    values, policy = load_eval(path, c, test_sigma, field, testset)
-                    if values is not None and len(values) == n_bodies and policy == meta["policy_sha256"]:
-                        found[seed] = values
+            c = point.seed(seed)
+            if self.eval_path(c, test_sigma, n_bodies, testset).exists() and (meta := self.meta(c, profile)) and \
+                    (values := self.evaluated(c, test_sigma, n_bodies, testset, meta["policy_sha256"], field)) is not None:
+                found[seed] = values
         return found
+
+    def evaluated(self, cell, test_sigma, n_bodies, testset, policy_sha256, field="returns", log=None):
+        """The per-body `field` of cell's eval file on test_sigma where it counts: intact (its
+        checksums), of these n_bodies, and of the policy `policy_sha256`; else None. An unusable
+        file is not evaluated (log, if given, says why): the grid evaluates it again."""
+        path = self.eval_path(cell, test_sigma, n_bodies, testset)
+        if not path.exists():
+            return None
+        try:
+            values, policy = load_eval(path, cell, test_sigma, field, testset)
+        except DmapError as e:
+            if log:
+                log(f"{e}: evaluating it again")
+            return None
+        # files from before speeds were kept have no `speeds`: they count as not evaluated
+        return values if values is not None and len(values) == n_bodies and policy == policy_sha256 else None
 
     def state(self, cell, profile, n_bodies, testset="ours"):
         """'evaluated', 'trained' (not evaluated on every test sigma), 'broken' (problem() says
         why) or 'missing'."""
         if self.problem(cell):
             return "broken"
-        if all(self.results(cell, [cell.seed], t, n_bodies, profile, testset=testset) for t in SIGMAS_TEST):
+        if all(self.results(cell.point, [cell.seed], t, n_bodies, profile, testset=testset) for t in SIGMAS_TEST):
             return "evaluated"
         return "trained" if self.trained(cell, profile) is not None else "missing"
 
@@ -2197,33 +2302,6 @@ def _stop_signals():
             signal.signal(s, h)
 
 
-CURVE_COLUMNS = ("env_step", "wall_s", "updates", "episodes", "train_return", "train_speed", "alpha",
-                 "critic_loss", "actor_loss")
-
-
-def curve_csv(rows):
-    """SAC rows have CURVE_COLUMNS; RMA phase 2 rows have their own (one per round)."""
-    columns = tuple(rows[0]) if rows else CURVE_COLUMNS
-    lines = [",".join(columns)] + [",".join(f"{r[c]:.6g}" if isinstance(r[c], float) else str(r[c])
-                                            for c in columns) for r in rows]
-    return "\n".join(lines) + "\n"
-
-
-def read_curve(path):
-    """curve.csv (SAC or RMA phase 2) as a structured array; a truncated or edited file is one
-    clear error."""
-    try:
-        curve = np.genfromtxt(path, delimiter=",", names=True, invalid_raise=True)
-        if curve.dtype.names is None or not {"env_step", "round"} & set(curve.dtype.names):
-            raise ValueError("neither an env_step nor a round column")
-        return np.atleast_1d(curve)
-    except (OSError, ValueError) as e:   # numpy's first line says only "Some errors were detected !"
-        lines = [line.strip() for line in str(e).splitlines() if line.strip()]
-        detail = next((line for line in lines if line.startswith("Line #")), lines[0] if lines else type(e).__name__)
-        raise DmapError(f"{path} is corrupt ({detail}): it is rewritten by training; retrain "
-                        "the cell with --force, or restore it from git") from None
-
-
 class RNG:
     """torch's generators and, if given, a numpy generator: one part of a checkpoint."""
 
@@ -2267,6 +2345,13 @@ class RunState:
     returns: list = dataclasses.field(default_factory=list)   # the student's returns in this round
     oracle_sha256: str = None   # the teacher's policy.pt: a resume must regress onto the same z(p)
 
+    def pay(self, owed):
+        """Add `owed` updates to the credit; return the whole ones, paid now."""
+        self.credit += owed
+        n = int(self.credit)
+        self.credit -= n
+        return n
+
     @classmethod
     def from_dict(cls, saved):
         state = cls(**{f.name: saved[f.name] for f in dataclasses.fields(cls) if f.name in saved})
@@ -2284,7 +2369,7 @@ class Resumable:
 
     def __init__(self, d, cfg, status, parts, log, resumed=lambda s: f"at env step {s.step} ({s.updates} updates)"):
         self.d, self.cfg, self.parts = d, cfg, parts
-        self.path, self.state = d / "checkpoint.pt", RunState()
+        self.path, self.state = d / Artifacts.CHECKPOINT, RunState()
         if status == "resume":
             saved = _torch_load(self.path)
             for name, part in parts.items():
@@ -2314,7 +2399,7 @@ class Resumable:
         self.tick()
         states = {name: part.state_dict() for name, part in self.parts.items()} | states
         if self.state.curve:
-            write_atomic(self.d / "curve.csv", curve_csv(self.state.curve))
+            write_atomic(self.d / Artifacts.CURVE, curve_csv(self.state.curve))
         save_torch_atomic(self.path, {"config": self.cfg.as_dict(), "run": dataclasses.asdict(self.state), **states})
 
     def stop_point(self, where, **states):
@@ -2326,9 +2411,14 @@ class Resumable:
                               "written, rerun the same command to resume", signum)
 
     def finish(self, actor, device, threads, **extra):
+        """Write the cell; a signal held during that save still stops the caller (128 + signum),
+        with the cell complete: there is nothing to resume."""
         self.tick()
         finish_cell(self.d, self.cfg, actor, self.state, device, threads, **extra)
         self.path.unlink(missing_ok=True)
+        if self.stop["signal"] is not None:
+            raise Interrupted(f"{self.cfg.cell.label}: stopped by signal {self.stop['signal']} during the final "
+                              "save; the cell is complete (nothing to resume)", self.stop["signal"])
 
 
 def _progress(enabled, length, label):
@@ -2351,7 +2441,7 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
         if status == "done":
             log(f"{d}: already trained with this config, skipped (--force retrains)")
             return d
-        if cfg.arch == "rma":
+        if ARCH[cfg.arch].phase2:
             return train_rma(cfg, root, d, status, device, threads, progress, log)
         return train_sac(cfg, d, status, device, threads, progress, log)
 
@@ -2391,63 +2481,85 @@ def crossed(step, every, num_envs):
     return step // every > (step - num_envs) // every
 
 
-def train_sac(cfg, d, status, device, threads, progress, log):
-    """The SAC loop of one cell (the caller holds its lock and decided new / resume): act (uniform
-    noise before learning_starts), step every env worker while the updates it pays for run."""
+def _started(cfg, device, threads):
+    """Where every training run starts: its device, its torch threads, torch's seed."""
     device = pick_device(device)
     torch.set_num_threads(check_positive("threads", threads))
     torch.manual_seed(cfg.seed)
+    return device
+
+
+def act(actor, rollout, device):
+    """The actor's sampled action for every env worker (no gradient)."""
+    with torch.no_grad():
+        mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
+        return squashed_sample(mean, log_std)[0].cpu().numpy()
+
+
+class Reporter:
+    """What a SAC run shows and records after each step: a curve.csv row every log_every env
+    steps (the last 10 episodes, the losses since the last row), and the bar on a terminal or,
+    elsewhere, a log line per row."""
+
+    def __init__(self, cfg, state, bar, progress, log):
+        self.cfg, self.s, self.bar, self.log, self.lines = cfg, state, bar, log, progress and bar is None
+        if bar is not None:
+            bar.update(state.step)
+        self.t0, self.step0 = time.perf_counter(), state.step
+
+    def __call__(self, sac):
+        s, cfg = self.s, self.cfg
+        rate = (s.step - self.step0) / (time.perf_counter() - self.t0)
+        status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
+            *s.recent[-1]) if s.recent else "no episode finished yet")
+        if crossed(s.step, cfg.log_every, cfg.num_envs) or s.step >= cfg.env_steps:
+            s.curve.append(curve_row(s, sac))
+            s.losses = dict(SUMS_ZERO)
+            if self.lines:
+                self.log(f"{cfg.cell.label}: step {s.step}/{cfg.env_steps}, {s.updates} updates, {status}")
+        if self.bar is not None:
+            self.bar.update(cfg.num_envs, status)
+
+
+def _replay_line(replay, cfg, device, threads):
+    raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated", "morphology")) * 4 + 4
+    n = replay.cap * cfg.num_envs
+    return (f"replay: {n} transitions, {replay.nbytes() / 2**20:.1f} MiB ({replay.nbytes() / n / raw:.2f}x the raw "
+            f"transition size), {'prioritised' if replay.tree is not None else 'uniform'}; device {device}, "
+            f"{threads} thread(s); precision {cfg.precision} ({precision_reason(cfg.arch, cfg.precision, device)})"
+            + (f", fp32 conv {cfg.conv}" if cfg.conv else ""))
+
+
+def train_sac(cfg, d, status, device, threads, progress, log):
+    """The SAC loop of one cell (the caller holds its lock and decided new / resume): act (uniform
+    noise before learning_starts), step every env worker while the updates it pays for run,
+    store, log, checkpoint."""
+    device = _started(cfg, device, threads)
     rng = np.random.default_rng(cfg.seed)
     sac = SAC(cfg.arch, cfg.env, device, cfg.sac_hparams, **net_options(cfg.as_dict()))
     replay = Replay(cfg.env, cfg.num_envs, cfg.buffer_size, cfg.prioritized, device, cfg.per_weights)
     history = "history" in sac.actor.inputs + sac.critic.inputs
-    n_a, n_envs, label = env_dims(cfg.env)[1], cfg.num_envs, cfg.cell.label
+    n_a, n_envs = ENV[cfg.env].dims[1], cfg.num_envs
     with Resumable(d, cfg, status, {"sac": sac, "replay": replay, "rng": RNG(rng)}, log) as run:
         s = run.state
-        raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated",
-                                                          "morphology")) * 4 + 4
-        log(f"replay: {replay.cap * n_envs} transitions, {replay.nbytes() / 2**20:.1f} MiB "
-            f"({replay.nbytes() / (replay.cap * n_envs) / raw:.2f}x the raw transition size), "
-            f"{'prioritised' if replay.tree is not None else 'uniform'}; device {device}, {threads} thread(s); "
-            f"precision {cfg.precision} ({precision_reason(cfg.arch, cfg.precision, device)})"
-            + (f", fp32 conv {cfg.conv}" if cfg.conv else ""))
-        rollout = Rollout(cfg.env, cfg.sigma, n_envs, _env_seed(cfg.seed, s.step), time_limit=cfg.time_limit)
-        try:
-            with _progress(progress, cfg.env_steps, label) as bar:
-                if bar is not None:
-                    bar.update(s.step)
-                t_start, step_start = time.perf_counter(), s.step
-                while s.step < cfg.env_steps:
-                    if s.step < cfg.learning_starts:
-                        action = rng.uniform(-1, 1, (n_envs, n_a)).astype(np.float32)
-                    else:
-                        with torch.no_grad():
-                            mean, log_std, _ = sac.actor(pick(rollout.obs_tensors(device), sac.actor))
-                            action = squashed_sample(mean, log_std)[0].cpu().numpy()
-                        s.credit += cfg.utd * n_envs
-                    n = int(s.credit)
-                    s.credit -= n
-                    finished = rollout.step(action, replay, work=lambda: sac_updates(
-                        sac, replay, n, cfg.batch_size, history, s))
-                    s.step += n_envs
-                    s.episodes += len(finished)
-                    s.recent = (s.recent + finished)[-10:]
-                    run.tick()
-                    rate = (s.step - step_start) / (time.perf_counter() - t_start)
-                    status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
-                        *s.recent[-1]) if s.recent else "no episode finished yet")
-                    if crossed(s.step, cfg.log_every, n_envs) or s.step >= cfg.env_steps:
-                        s.curve.append(curve_row(s, sac))
-                        s.losses = dict(SUMS_ZERO)
-                        if progress and bar is None:
-                            log(f"{label}: step {s.step}/{cfg.env_steps}, {s.updates} updates, {status}")
-                    if bar is not None:
-                        bar.update(n_envs, status)
-                    run.stop_point(f"at env step {s.step}")
-                    if crossed(s.step, cfg.checkpoint_every, n_envs):
-                        run.checkpoint()
-        finally:
-            rollout.close()
+        log(_replay_line(replay, cfg, device, threads))
+        with _progress(progress, cfg.env_steps, cfg.cell.label) as bar, contextlib.closing(Rollout(
+                cfg.env, cfg.sigma, n_envs, _env_seed(cfg.seed, s.step), time_limit=cfg.time_limit)) as rollout:
+            report = Reporter(cfg, s, bar, progress, log)
+            while s.step < cfg.env_steps:
+                learning = s.step >= cfg.learning_starts
+                action = act(sac.actor, rollout, device) if learning else \
+                    rng.uniform(-1, 1, (n_envs, n_a)).astype(np.float32)
+                n = s.pay(cfg.utd * n_envs if learning else 0.0)
+                # the env workers step while the n updates run here; the transitions go to replay
+                finished = rollout.step(action, replay, work=lambda: sac_updates(sac, replay, n, cfg.batch_size,
+                                                                                 history, s))
+                s.step, s.episodes, s.recent = s.step + n_envs, s.episodes + len(finished), (s.recent + finished)[-10:]
+                run.tick()
+                report(sac)
+                run.stop_point(f"at env step {s.step}")
+                if crossed(s.step, cfg.checkpoint_every, n_envs):
+                    run.checkpoint()
         run.finish(sac.actor, device, threads, replay_bytes=replay.nbytes())
     log(f"{d}: trained {s.step} env steps, {s.updates} updates in {s.wall_s:.0f} s")
     return d
@@ -2458,9 +2570,7 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     TCN adapter onto the frozen Oracle's z(p), on histories
     the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first.
     Resumable like train_sac: a checkpoint after every round and on SIGINT/SIGTERM."""
-    device = pick_device(device)
-    torch.set_num_threads(check_positive("threads", threads))
-    torch.manual_seed(cfg.seed)
+    device = _started(cfg, device, threads)
     oracle_cfg = dataclasses.replace(cfg, arch="oracle", precision=default_precision("oracle", device), conv=None,
                                      **{f.name: None for f in dataclasses.fields(cfg) if f.name.startswith("rma_")})
     oracle_dir = Artifacts(root).dir(cfg.cell.needs)
@@ -2468,8 +2578,8 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
         train(oracle_cfg, root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
-    oracle_sha = json.loads((oracle_dir / "meta.json").read_text())["policy_sha256"]
-    actor = RMAActor(*env_dims(cfg.env), precision=cfg.precision, conv=cfg.conv)
+    oracle_sha = json.loads((oracle_dir / Artifacts.META).read_text())["policy_sha256"]
+    actor = RMAActor(*ENV[cfg.env].dims, precision=cfg.precision, conv=cfg.conv)
     actor.oracle.load_state_dict(oracle.state_dict())
     actor.to(device)
     opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg.rma_lr)
@@ -2483,15 +2593,11 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
             raise DmapError(f"{oracle_dir} was retrained after this RMA run began (another policy.pt): "
                             "its checkpoint regresses onto the old Oracle's z(p); pass --force to start phase 2 again")
         s.oracle_sha256 = oracle_sha
-        rollout = Rollout(cfg.env, cfg.sigma, cfg.num_envs, _env_seed(cfg.seed, s.step),
-                          max_episode_steps=cfg.rma_max_steps)
-        try:
+        with contextlib.closing(Rollout(cfg.env, cfg.sigma, cfg.num_envs, _env_seed(cfg.seed, s.step),
+                                        max_episode_steps=cfg.rma_max_steps)) as rollout:
             while s.round < cfg.rma_rounds:
                 while len(s.returns) < cfg.rma_episodes:    # the student acts: its own histories
-                    with torch.no_grad():
-                        mean, log_std, _ = actor(pick(rollout.obs_tensors(device), actor))
-                        action = squashed_sample(mean, log_std)[0].cpu().numpy()
-                    s.returns += [ret for ret, _ in rollout.step(action, data)]
+                    s.returns += [ret for ret, _ in rollout.step(act(actor, rollout, device), data)]
                     s.step += cfg.num_envs
                     run.stop_point(f"in RMA round {s.round + 1}")
                 before_fit = copy.deepcopy({name: part.state_dict() for name, part in learner.items()})
@@ -2505,8 +2611,6 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
                         f"student return {np.mean(s.returns):.0f}, regression loss {loss:.4g}")
                 s.round, s.returns = s.round + 1, []
                 run.checkpoint()
-        finally:
-            rollout.close()
         run.finish(actor.cpu(), device, threads, oracle_policy_sha256=oracle_sha)
     return d
 
@@ -2541,6 +2645,12 @@ def _fit_adapter(actor, opt, data, cfg, stop):
 
 # --- Zero-shot evaluation ---------------------------------------------------------------------
 EVAL_BATCH = 50  # bodies per policy call, padded: a body's actions never depend on its batch-mates
+
+
+def body_chunks(n):
+    """The slices of n bodies that evaluate_bodies runs at a time (EVAL_BATCH each); body i
+    of a chunk keeps its index range(n)[chunk][i], its reset seed."""
+    return [slice(i, min(i + EVAL_BATCH, n)) for i in range(0, n, EVAL_BATCH)]
 EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial joint noise)
 
 
@@ -2556,14 +2666,40 @@ def com_xy(env):
     return (m[:, None] * np.array(xyz)[:, :2]).sum(0) / m.sum()
 
 
+class Tracer:
+    """evaluate_bodies' observer for the figures' analyses: per body, per step, K (DMAP), the
+    (s_t, a_t) pair, the reward and the centre-of-mass speed (com_xy, over the env's dt)."""
+
+    def __init__(self, envs):
+        self.envs, self.dt = envs, envs[0].unwrapped.scene.dt
+        self.pos = [com_xy(env) for env in envs]
+        self.traces = [{"K": [], "x": [], "reward": [], "speed": []} for _ in envs]
+
+    def switched(self, i):
+        self.pos[i] = com_xy(self.envs[i])   # the new body's centre: no jump counted as speed
+
+    def acting(self, i, obs, action, extra):
+        self.traces[i]["x"].append(np.concatenate([obs["state"], action]))
+        if "K" in extra:
+            self.traces[i]["K"].append(extra["K"][i].numpy())
+
+    def stepped(self, i, reward):
+        new = com_xy(self.envs[i])
+        self.traces[i]["speed"].append(float(np.linalg.norm(new - self.pos[i]) / self.dt))
+        self.traces[i]["reward"].append(reward)
+        self.pos[i] = new
+
+    def result(self):
+        return [{k: np.array(v) for k, v in tr.items()} for tr in self.traces]
+
+
 def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_BATCH,
                     max_episode_steps=MAX_EPISODE_STEPS, trace=False, switch=None):
     """One deterministic episode, a = tanh(mean), per body (body i resets with seed EVAL_SEED +
     indices[i]); all bodies step together and share one policy call per step, padded to `batch`
     rows. Returns {"returns", "lengths", "distances", "speeds"}: arrays over the bodies; a
-    distance (m) and speed (m/s) are the torso's at the end. With `trace`, also "traces": per
-    body, per step, K (DMAP), the (s_t, a_t) pair, the reward and the centre-of-mass speed (the
-    figures' analyses). `switch=(t, bodies2)`: body i becomes bodies2[i] at step t (set_morphology)."""
+    distance (m) and speed (m/s) are the torso's at the end. With `trace`, also "traces" (Tracer).
+    `switch=(t, bodies2)`: body i becomes bodies2[i] at step t (set_morphology)."""
     n = len(bodies)
     if not 0 < n <= batch:
         raise DmapError(f"evaluate_bodies takes 1..{batch} bodies, got {n}")
@@ -2575,9 +2711,7 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
     padded = {key: torch.zeros((batch,) + value.shape) for key, value in obs[0].items()}
     returns, lengths, live = np.zeros(n), np.zeros(n, np.int64), np.ones(n, bool)
     distances, speeds = np.zeros(n), np.zeros(n)
-    traces = [{"K": [], "x": [], "reward": [], "speed": []} for _ in range(n)] if trace else None
-    pos = [com_xy(env) for env in envs] if trace else None
-    dt = envs[0].unwrapped.scene.dt
+    tracer = Tracer(envs) if trace else None
     kwargs = {"ablate": True} if ablate else {}
     try:
         t = 0
@@ -2585,47 +2719,39 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
             if switch is not None and t == switch[0]:
                 for i in np.flatnonzero(live):
                     obs[i] = envs[i].set_morphology(switch[1][i])
-                    if trace:
-                        pos[i] = com_xy(envs[i])
+                    if tracer:
+                        tracer.switched(i)
                 morphology[:n] = torch.as_tensor(np.asarray(switch[1][:n]), dtype=torch.float32)
             for key in padded:
                 padded[key][:n] = torch.as_tensor(np.stack([o[key] for o in obs]))
-            with torch.no_grad():
+            with torch.no_grad():   # one policy call for every body
                 mean, _, extra = actor(pick(dict(padded, morphology=morphology), actor), **kwargs)
             action = torch.tanh(mean[:n]).numpy()
             for i in np.flatnonzero(live):
-                if trace:
-                    traces[i]["x"].append(np.concatenate([obs[i]["state"], action[i]]))
-                    if "K" in extra:
-                        traces[i]["K"].append(extra["K"][i].numpy())
+                if tracer:
+                    tracer.acting(i, obs[i], action[i], extra)
                 obs[i], reward, terminated, truncated, info = envs[i].step(action[i])
                 returns[i] += reward
                 lengths[i] += 1
                 distances[i], speeds[i] = info["distance"], info["speed"]
                 live[i] = not (terminated or truncated)
-                if trace:
-                    new = com_xy(envs[i])
-                    traces[i]["speed"].append(float(np.linalg.norm(new - pos[i]) / dt))
-                    traces[i]["reward"].append(reward)
-                    pos[i] = new
+                if tracer:
+                    tracer.stepped(i, reward)
             t += 1
     finally:
         for env in envs:
             env.close()
     out = {"returns": returns, "lengths": lengths, "distances": distances, "speeds": speeds}
-    if trace:
-        out["traces"] = [{k: np.array(v) for k, v in tr.items()} for tr in traces]
-    return out
+    return out | ({"traces": tracer.result()} if tracer else {})
 
 
 def trace_bodies(actor, env_name, bodies, max_steps, switch_bodies=None):
     """evaluate_bodies with traces over any number of bodies (in chunks of EVAL_BATCH): the list
     of per-body traces; `switch_bodies[i]` replaces body i at max_steps // 2."""
     traces = []
-    for i in range(0, len(bodies), EVAL_BATCH):
-        chunk = slice(i, i + EVAL_BATCH)
+    for chunk in body_chunks(len(bodies)):
         switch = None if switch_bodies is None else (max_steps // 2, switch_bodies[chunk])
-        traces += evaluate_bodies(actor, env_name, bodies[chunk], range(i, min(i + EVAL_BATCH, len(bodies))),
+        traces += evaluate_bodies(actor, env_name, bodies[chunk], range(len(bodies))[chunk],
                                   max_episode_steps=max_steps, trace=True, switch=switch)["traces"]
     return traces
 
@@ -2648,23 +2774,19 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
     artifacts = Artifacts(root)
     env_name, arch, source = cell.env, cell.arch, artifacts.dir(cell.source)
     actor, _ = load_policy(source)   # checked against meta.json once, shared by every chunk
-    meta = json.loads((source / "meta.json").read_text())
+    meta = json.loads((source / Artifacts.META).read_text())
     written, code = [], code_version()
     for test_sigma in test_sigmas:
         path = artifacts.eval_path(cell, test_sigma, n_bodies, testset)
-        kept, policy = None, None
-        if path.exists() and not force:
-            try:
-                kept, policy = load_eval(path, cell, test_sigma, "speeds", testset)
-            except DmapError as e:   # an eval is recomputed exactly from the same weights
-                log(f"{e}: evaluating it again")
-        # redone: files from before speeds were kept, and those of weights since retrained
-        if kept is not None and len(kept) == n_bodies and policy == meta["policy_sha256"]:
+        # redone (exactly, from the same weights): bad files, those from before speeds were kept,
+        # and those of weights since retrained
+        if not force and artifacts.evaluated(cell, test_sigma, n_bodies, testset, meta["policy_sha256"], "speeds",
+                                             log) is not None:
             continue
         bodies, sha = load_testset(env_name, test_sigma, testset)
         bodies = bodies[:n_bodies]
-        chunks = [(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, min(i + EVAL_BATCH, len(bodies))),
-                   arch == "dmap-ne") for i in range(0, len(bodies), EVAL_BATCH)]
+        chunks = [(actor, env_name, bodies[chunk], range(len(bodies))[chunk], ARCH[arch].ablate)
+                  for chunk in body_chunks(len(bodies))]
         with _stopped_by_signals(f"eval of {cell.label}"):
             results = _map_chunks(_eval_chunk, chunks, jobs)
         out = {key: np.concatenate([r[key] for r in results]) for key in results[0]}
@@ -2747,7 +2869,6 @@ def paired_test(per_seed_a, per_seed_b):
 
 # --- verify: a reviewer's check of the cached cells --------------------------------------------
 VERIFY_BODIES = 5   # bodies re-evaluated per eval file: the committed Hopper grid in minutes
-EVAL_NAME = re.compile(rf"eval_sigma([0-9.]+)(?:_bodies(\d+))?(?:_({'|'.join(TESTSETS)}))?\.json")
 
 
 def verify_integrity(root):
@@ -2766,12 +2887,12 @@ def verify_integrity(root):
     for d in sorted(p for p in Path(root).glob("*/*/sigma*/seed*") if p.is_dir()):
         try:
             cell = Artifacts.cell_at(d)
-            meta = artifacts.intact(cell)[0] if (artifacts.dir(cell.source) / "meta.json").exists() else None
+            meta = artifacts.intact(cell)[0] if (artifacts.dir(cell.source) / Artifacts.META).exists() else None
         except (OSError, DmapError) as e:
             problems[str(e)] = None
             continue
-        for path in sorted(d.glob("eval_sigma*.json")):
-            match = EVAL_NAME.fullmatch(path.name)
+        for path in sorted(d.glob(Artifacts.EVALS)):
+            match = Artifacts.EVAL_NAME.fullmatch(path.name)
             try:
                 if match is None:
                     raise DmapError(f"{path}: not an eval file name (eval_sigma<σ>[_bodies<n>][_paper].json)")
@@ -2798,7 +2919,7 @@ def _reevaluate(args):
     stored = json.loads(Path(path).read_text())
     actor, _ = load_policy(Artifacts(root).dir(cell.source))
     bodies = load_testset(cell.env, test_sigma, testset)[0][:n]
-    out = evaluate_bodies(actor, cell.env, bodies, range(len(bodies)), ablate=cell.arch == "dmap-ne")
+    out = evaluate_bodies(actor, cell.env, bodies, range(len(bodies)), ablate=ARCH[cell.arch].ablate)
     returns, old = np.round(out["returns"], 6), np.asarray(stored["returns"][:len(bodies)])
     name = f"{cell.label} σ {test_sigma}" + ("" if testset == "ours" else f" ({testset}'s bodies)")
     if stored.get("machine") == machine():
@@ -2822,13 +2943,9 @@ def _reevaluate(args):
 # =============================================================================================
 
 
-# Seconds per gradient update (batch 256, one thread) and per env step of one cell, measured on
-# this project's 2-core machine (`bench --what update`, `bench --what train`); estimates only.
-EST_UPDATE_S = {"ant": {"simple": 0.011, "oracle": 0.012, "tcn": 0.016, "dmap": 0.080},
-                "half_cheetah": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
-                "walker": {"simple": 0.010, "oracle": 0.011, "tcn": 0.014, "dmap": 0.050},
-                "hopper": {"simple": 0.009, "oracle": 0.010, "tcn": 0.012, "dmap": 0.040}}
-# A bf16 encoder divides those update times (bench --what update, 1 thread: dmap 1.84x hopper,
+# The cost model of a cell (estimates only): seconds per gradient update from its ArchSpec,
+# per env step from `bench --what train` on this project's 2-core machine. A bf16 encoder divides
+# the update times (bench --what update, 1 thread: dmap 1.84x hopper,
 # 2.02x ant; tcn 1.2x); RMA's SAC phase is the fp32 Oracle's.
 EST_BF16_SPEEDUP = {"dmap": 1.8, "tcn": 1.2}
 # Fitted to the medium Hopper cells, trained two side by side on the 2 cores (each trainer with
@@ -2843,7 +2960,7 @@ def measured_train_s(root, profile):
     """{(env, arch): the median wall time (s) of the cells of `profile` trained under root}, from
     their meta.json: what a cell took, one thread each, two trainers on a 2-core machine."""
     times = {}
-    for path in Path(root).glob("*/*/sigma*/seed*/meta.json"):
+    for path in Path(root).glob(f"*/*/sigma*/seed*/{Artifacts.META}"):
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
             meta = json.loads(path.read_text())
             if meta["profile"] == profile and meta["wall_s"] > 0:
@@ -2852,16 +2969,23 @@ def measured_train_s(root, profile):
     return {key: float(np.median(v)) for key, v in times.items()}
 
 
+def _update_s(arch, env_name):
+    """Estimated seconds per update: the arch's measured hopper and ant times (ArchSpec.update_s),
+    interpolated by the body's history channels N_S + N_A (hopper 18, ant 36)."""
+    (hopper_s, ant_s), (c_h, c_a, c) = ARCH[arch].update_s, (sum(ENV[e].dims[:2]) for e in ("hopper", "ant", env_name))
+    return hopper_s + (ant_s - hopper_s) * (c - c_h) / (c_a - c_h)
+
+
 def _train_cpu_s(cell, profile, measured=None):
     """CPU seconds to train one trainable cell (rma: phase 2 only; its Oracle is a cell): the
     measured time of such cells where there is one (measured_train_s), else the cost model."""
     if measured and (cell.env, cell.arch) in measured:
         return measured[cell.env, cell.arch]
     budget, env_name = PROFILES[profile], cell.env
-    if cell.arch == "rma":
+    if ARCH[cell.arch].phase2:
         rma = RMA_PROFILES[profile]
         return rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
-    update_s = EST_UPDATE_S[env_name][cell.arch]
+    update_s = _update_s(cell.arch, env_name)
     if default_precision(cell.arch) == "bf16":
         update_s /= EST_BF16_SPEEDUP.get(cell.arch, 1.0)
     return budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s * EST_SHARED_CORES)
@@ -2872,7 +2996,7 @@ def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: F
     (dmap-ne: its dmap cell) and needs (rma: its Oracle), each such cell once and only where
     `trained(cell)` says it is not trained yet; `measured`: measured_train_s()."""
     eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
-    to_train = {c.source for c in cells} | {c.needs for c in cells if c.needs is not None}
+    to_train = {t for c in cells for t in c.trains}
     return len(cells) * eval_s + sum(_train_cpu_s(c, profile, measured) for c in to_train if not trained(c))
 
 
@@ -2974,7 +3098,7 @@ def _ray_map(tasks, cpus_per_cell, stop):
             for ref in ended:
                 with contextlib.suppress(Exception):
                     ray.get(ref)
-                if (Artifacts(refs[ref][0]).dir(refs[ref][1].source) / "checkpoint.pt").exists():
+                if (Artifacts(refs[ref][0]).dir(refs[ref][1].source) / Artifacts.CHECKPOINT).exists():
                     yield refs[ref], Interrupted("stopped", stop["signal"])
             return
         if not ready:
@@ -3005,7 +3129,7 @@ def training_progress(d, cfg):
     """A run's last curve row against its config, in words: SAC's env steps, return and speed, or
     RMA phase 2's round and student return; None before its first row."""
     try:   # a curve being replaced, or not yet written
-        row = read_curve(Path(d) / "curve.csv")[-1]
+        row = read_curve(Path(d) / Artifacts.CURVE)[-1]
     except (DmapError, IndexError):
         return None
     if "round" in row.dtype.names:   # rounds count from 0
@@ -3024,13 +3148,13 @@ def _heartbeat(root, cells, profile, log, every):
     import threading
     done, busy = threading.Event(), threading.Lock()
     # what filling the cells trains: dmap-ne's DMAP cell, RMA's Oracle cell too, each once
-    trained = list(dict.fromkeys(t for c in cells for t in (c.needs, c.source) if t is not None))
+    trained = list(dict.fromkeys(t for c in cells for t in c.trains))
 
     def beat_once(since):
         for c in trained:
             d = Artifacts(root).dir(c)
             with contextlib.suppress(OSError):
-                if (d / "curve.csv").stat().st_mtime >= since and (
+                if (d / Artifacts.CURVE).stat().st_mtime >= since and (
                         p := training_progress(d, TrainConfig.for_cell(c, profile))):
                     log(f"  {c.label}: {p}")
 
@@ -3057,7 +3181,7 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
     Two waves: RMA and DMAP-ne read the Oracle and DMAP cells, so they run after them."""
     check_positive("jobs", jobs)
     cells = [c if isinstance(c, Cell) else Cell(*c) for c in cells]
-    waves = [sorted((c for c in cells if (c.needs is not None or c.source != c) == second),
+    waves = [sorted((c for c in cells if (c.trains != (c,)) == second),
                     key=lambda c: -estimate_cpu_s([c], profile))
              for second in (False, True)]   # longest first: the last cells to finish are short
     failed, done, total, stopped = {}, 0, len(cells), []
@@ -3090,10 +3214,109 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
 
 # =============================================================================================
 # 11. Tables
-# Owns every table of the paper as Markdown, LaTeX and CSV, a cell without results shown
-# missing, never invented; and reproduce_grid, a grid filled then tabled (its report). Uses 1-10
-# and the paper's values (appendix).
+# Owns the paper's values (its means ± SEM and bold marks, as data), every table of the paper as
+# Markdown, LaTeX and CSV, a cell without results shown missing, never invented; and
+# reproduce_grid, a grid filled then tabled (its report). Uses 1-10 and the authors' release (14).
 # =============================================================================================
+
+# --- The paper's values: its tables' means ± SEM and its bold marks, as data -------------------
+# The paper's published mean ± SEM (its Tables 1-8), typed in once as data for --compare-paper.
+# One row per (env, train sigma, test sigma); the columns are named by the header row, in the
+# paper's order.
+PAPER_RESULTS = """
+env        train test     rma      dmap   dmap-ne       tcn    oracle    simple
+ant          0.1 0.1   2138±16   2240±11   1966±18    932±45   2148±16   2164±17
+ant          0.1 0.3   1124±26   1105±26   1004±22    479±26   1078±27   1034±28
+ant          0.1 0.5    604±17    579±18    536±16    289±15    598±16    572±19
+ant          0.1 0.7    145±30    129±30    139±28    162±16    154±30    169±26
+ant          0.3 0.1    2103±6    2051±7    2015±6    238±12    2124±5   1671±20
+ant          0.3 0.3   1700±17   1623±19   1542±19    251±11   1723±18   1270±20
+ant          0.3 0.5    924±22    856±22    833±20     227±9    900±24    796±18
+ant          0.3 0.7    306±32    228±33    230±32    185±12    261±30    283±28
+ant          0.5 0.1    1667±5    1477±5    1347±7    692±30    1665±6    358±13
+ant          0.5 0.3   1428±11   1280±11   1133±11    620±26   1454±11    444±14
+ant          0.5 0.5    966±16    960±14    881±12    481±20    974±18    391±14
+ant          0.5 0.7    409±27    504±22    364±31    273±21    479±21    236±20
+half_cheetah 0.1 0.1   2197±16   2261±11   1493±15   2278±10   2203±17   1633±25
+half_cheetah 0.1 0.3   1159±38   1369±38    877±36   1426±36    966±43    825±36
+half_cheetah 0.1 0.5    216±49    374±52    137±46    475±51    100±48    208±41
+half_cheetah 0.1 0.7   -307±45   -142±48   -205±44   -147±48   -375±44   -225±42
+half_cheetah 0.3 0.1   1795±11    1900±9   1578±15    1719±8    1824±9   1704±11
+half_cheetah 0.3 0.3   1402±27   1577±22   1132±29   1540±20   1469±24   1412±22
+half_cheetah 0.3 0.5    822±42   1033±38    552±42   1117±35    892±43    787±40
+half_cheetah 0.3 0.7    350±48    453±47    151±45    462±45    250±50    267±45
+half_cheetah 0.5 0.1    748±23    816±12    718±18    466±33    834±17     601±7
+half_cheetah 0.5 0.3    697±23    788±15    660±22    603±27    766±21     585±9
+half_cheetah 0.5 0.5    595±26    669±23    507±29    553±27    668±24    482±19
+half_cheetah 0.5 0.7    399±30    443±30    303±33    373±31    364±33    312±27
+walker       0.1 0.1   1750±28   1229±24    337±16   1060±42   1780±26   1909±17
+walker       0.1 0.3    877±37    666±25    283±15    504±31    622±34    900±37
+walker       0.1 0.5    318±26    265±19    153±13    211±20    226±20    354±27
+walker       0.1 0.7    165±20    140±15    114±12    113±14    106±14    165±19
+walker       0.3 0.1    906±22     943±9    482±15    574±19   1028±21    846±12
+walker       0.3 0.3    836±23    893±11    470±16    518±19    908±23    691±17
+walker       0.3 0.5    487±23    518±20    239±14    342±18    491±24    388±18
+walker       0.3 0.7    248±18    289±19    171±14    219±16    267±19    221±16
+walker       0.5 0.1    746±13     949±7    533±17    702±16    783±14    468±12
+walker       0.5 0.3    722±14    887±11    490±17    716±16    787±13    484±13
+walker       0.5 0.5    579±17    743±15    341±17    584±18    625±17    397±14
+walker       0.5 0.7    374±17    504±19    207±15    418±19    424±18    318±14
+hopper       0.1 0.1   1859±19   1842±18    984±33   1762±16   1859±18   1807±25
+hopper       0.1 0.3   1044±34    857±33    536±27    960±36    947±33    760±35
+hopper       0.1 0.5    356±24    308±23    216±20    310±29    417±25    303±22
+hopper       0.1 0.7    217±19    208±19    160±15    206±24    219±18    188±18
+hopper       0.3 0.1   1683±16   1676±14    729±25   1591±12   1618±16    1351±9
+hopper       0.3 0.3   1267±27   1316±24    748±23   1368±20   1296±26   1121±18
+hopper       0.3 0.5    532±28    729±30    456±23    672±29    666±29    562±23
+hopper       0.3 0.7    329±24    443±27    334±21    382±26    371±26    342±21
+hopper       0.5 0.1   1169±13    1109±5    612±19    1272±8   1224±13    1002±7
+hopper       0.5 0.3    961±18    1102±8    675±19   1161±14   1070±16   1036±12
+hopper       0.5 0.5    730±21    953±15    482±20   1017±18    919±18    863±19
+hopper       0.5 0.7    428±21    591±23    342±19    643±25    558±22    576±22
+"""
+
+
+# The paper's bold marks in its four two-arch tables (tab:oracle_adapt, tab:dmap_ablation,
+# tab:simple_oracle, tab:tcn_dmap_iid): the arch a paired t-test found better at p < 0.001, or
+# "-" for no significant difference. One row per (table, sigma), IID; columns in ENV_NAMES order.
+PAPER_MARKS = """
+tab:oracle_adapt  0.1  -       -       -       -
+tab:oracle_adapt  0.3  -       oracle  oracle  -
+tab:oracle_adapt  0.5  -       oracle  oracle  oracle
+tab:dmap_ablation 0.1  dmap    dmap    dmap    dmap
+tab:dmap_ablation 0.3  dmap    dmap    dmap    dmap
+tab:dmap_ablation 0.5  dmap    dmap    dmap    dmap
+tab:simple_oracle 0.1  -       oracle  simple  -
+tab:simple_oracle 0.3  oracle  oracle  oracle  oracle
+tab:simple_oracle 0.5  oracle  oracle  oracle  oracle
+tab:tcn_dmap_iid  0.1  dmap    -       dmap    dmap
+tab:tcn_dmap_iid  0.3  dmap    -       dmap    tcn
+tab:tcn_dmap_iid  0.5  dmap    dmap    dmap    tcn
+"""
+
+
+def paper_marks():
+    """{(table label, env, sigma): the arch the paper marks better, or None}."""
+    out = {}
+    for line in PAPER_MARKS.strip().splitlines():
+        label, sigma, *marks = line.split()
+        for env_name, mark in zip(ENV_NAMES, marks, strict=True):
+            out[label, env_name, float(sigma)] = None if mark == "-" else mark
+    return out
+
+
+def paper_results():
+    """{(env, train sigma, test sigma, arch): (mean, sem)} of the paper."""
+    out = {}
+    header, *rows = PAPER_RESULTS.strip().splitlines()
+    archs = header.split()[3:]
+    for line in rows:
+        env_name, train_sigma, test_sigma, *cells = line.split()
+        for arch, cell in zip(archs, cells, strict=True):
+            mean, sem = cell.split("±")
+            out[env_name, float(train_sigma), float(test_sigma), arch] = (float(mean), float(sem))
+    return out
+
 
 P_BOLD = 1e-3
 PAIRED_TEST_LINE = "Paired t-test over the test bodies, on per-body means over the seeds both arms have:"
@@ -3107,7 +3330,6 @@ PAIR_TABLES = {  # label: (archs compared, caption)
                                                 "± SEM on the held-out test bodies."),
     "tab:tcn_dmap_iid": (("tcn", "dmap"), "IID performance of TCN and DMAP, mean episode reward ± SEM."),
 }
-ALL_ARCH_ORDER = ("rma", "dmap", "dmap-ne", "tcn", "oracle", "simple")  # column order of the paper
 GRID_TABLES = {  # label: (train sigma or None for IID, caption)
     "tab:iid_performance": (None, "IID performance (train σ = test σ) for all architectures, environments "
                                   "and perturbation intensities, as mean ± SEM."),
@@ -3190,14 +3412,14 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
                        "a paired t-test over the bodies." if bodies else ".") if compare_paper else ""))
 
     def results(e, a, trained, tested, field="returns"):
-        return Artifacts(root).results(Cell(e, a, trained, 0), seeds, tested, n_bodies, profile, field, testset)
+        return Artifacts(root).results(Point(e, a, trained), seeds, tested, n_bodies, profile, field, testset)
 
     def cell(e, a, trained, tested):
         return _cell(results(e, a, trained, tested), len(seeds), paper.get((e, trained, tested, a)),
                      results(e, a, trained, tested, "speeds"), bodies.get((e, a, trained, tested)))
     if label in PAIR_TABLES:
         archs, caption = PAIR_TABLES[label]
-        header = ["σ"] + [f"{ENV_LABELS[e]} {ARCH_LABELS[a]}" for e in envs for a in archs]
+        header = ["σ"] + [f"{ENV[e].label} {ARCH[a].label}" for e in envs for a in archs]
         rows, tests, verdicts = [], [], []
         marks = paper_marks() if compare_paper else {}
         for sigma in sigmas:
@@ -3208,7 +3430,7 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
                 best = int(diff > 0)   # the arm the test favours (its seeds may be fewer than a cell's)
                 row += [(cell(e, a, sigma, sigma), p < P_BOLD and i == best) for i, a in enumerate(archs)]
                 if n:
-                    tests.append(f"{ENV_LABELS[e]} σ = {sigma}: {ARCH_LABELS[archs[1]]} − {ARCH_LABELS[archs[0]]} = "
+                    tests.append(f"{ENV[e].label} σ = {sigma}: {ARCH[archs[1]].label} − {ARCH[archs[0]].label} = "
                                  f"{diff:+.0f} per body, p = {p:.2g} ({n} seed(s) paired)")
                 if (label, e, sigma) in marks:
                     verdicts.append(verdict(archs, marks[label, e, sigma], diff, p, n) | {"env": e, "sigma": sigma})
@@ -3216,13 +3438,13 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
         table = {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows, "tests": tests}
         return table | ({"verdicts": verdicts, "near_paper": near_paper(rows)} if compare_paper else {})
     train_sigma, caption = GRID_TABLES[label]
-    header = ["Env σ"] + [ARCH_LABELS[a] for a in ALL_ARCH_ORDER]
+    header = ["Env σ"] + [ARCH[a].label for a in PAPER_ARCH_ORDER]
     rows = []
     for e in envs:
         for sigma in (sigmas if train_sigma is None else SIGMAS_TEST):
             trained = sigma if train_sigma is None else train_sigma
-            rows.append([(f"{ENV_LABELS[e]} σ={sigma}", False)] + [
-                (cell(e, a, trained, sigma), False) for a in ALL_ARCH_ORDER])
+            rows.append([(f"{ENV[e].label} σ={sigma}", False)] + [
+                (cell(e, a, trained, sigma), False) for a in PAPER_ARCH_ORDER])
     table = {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows}
     return table | ({"near_paper": near_paper(rows)} if compare_paper else {})
 
@@ -3247,9 +3469,9 @@ def verdict_text(v):
         if winner is None:
             return "no difference"
         loser = next(a for a in v["archs"] if a != winner)
-        return f"{ARCH_LABELS[winner]} > {ARCH_LABELS[loser]}"
+        return f"{ARCH[winner].label} > {ARCH[loser].label}"
     ours = f"ours {mark(v['ours'])} (p = {v['p']:.2g}, {v['n']} seed(s))" if v["n"] else "ours untested (no cells)"
-    return f"{ENV_LABELS[v['env']]} σ = {v['sigma']}: paper {mark(v['paper'])}; {ours}: {v['agreement']}"
+    return f"{ENV[v['env']].label} σ = {v['sigma']}: paper {mark(v['paper'])}; {ours}: {v['agreement']}"
 
 
 def near_paper(rows):
@@ -3410,8 +3632,6 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
 # analyses that need new episodes (attention, UMAP, sweep, adaptation) run the trained policies.
 FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep", "adaptation", "bodies", "paper")
 NEEDS_ANT = ("limb_sweep",)   # the paper's single-limb sweep is of the Ant, whatever --envs says
-ARCH_COLORS = {"simple": "#7f7f7f", "oracle": "#1f77b4", "tcn": "#ff7f0e", "rma": "#9467bd", "dmap": "#2ca02c",
-               "dmap-ne": "#98df8a"}
 WINDOW = 30  # steps per speed average (paper §4.4)
 # Bodies per seed the analyses run: each is a 1000-step episode, and attention + UMAP + adaptation
 # on 100 bodies x 3 seeds are 1.7 M env steps (~25 min on one core); 20 keep `figures` near 5 min
@@ -3468,7 +3688,7 @@ def _require(missing, what):
 
 def _per_body(ctx, env_name, arch, sigma, test_sigma, missing, field="returns"):
     """Per-body mean return (or speed, ...) over the asked seeds (None if any seed is missing)."""
-    res = Artifacts(ctx["root"]).results(Cell(env_name, arch, sigma, 0), ctx["seeds"], test_sigma, ctx["n_bodies"],
+    res = Artifacts(ctx["root"]).results(Point(env_name, arch, sigma), ctx["seeds"], test_sigma, ctx["n_bodies"],
                                          ctx["profile"], field)
     lost = [Cell(env_name, arch, sigma, k).label + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
     missing += lost
@@ -3491,16 +3711,16 @@ def fig_curves(ctx):
                 missing += lost if col < 2 else []
                 if lost:
                     continue
-                curves = [read_curve(d / "curve.csv") for d in cells.values()]
+                curves = [read_curve(d / Artifacts.CURVE) for d in cells.values()]
                 if any(column not in c.dtype.names for c in curves):   # trained before speeds were kept
                     continue
                 n = min(len(c) for c in curves)
                 y = np.array([c[column][:n] for c in curves])
                 x, mean = curves[0]["env_step"][:n], np.nanmean(y, 0)
                 sem = np.nanstd(y, 0, ddof=1) / np.sqrt(len(y)) if len(y) > 1 else np.zeros_like(mean)
-                ax.plot(x, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], lw=1.2)
-                ax.fill_between(x, mean - sem, mean + sem, color=ARCH_COLORS[arch], alpha=0.25, lw=0)
-            ax.set(title=f"{ENV_LABELS[e]}, σ = {sigma}", xlabel="env steps",
+                ax.plot(x, mean, color=ARCH[arch].color, label=ARCH[arch].label, lw=1.2)
+                ax.fill_between(x, mean - sem, mean + sem, color=ARCH[arch].color, alpha=0.25, lw=0)
+            ax.set(title=f"{ENV[e].label}, σ = {sigma}", xlabel="env steps",
                    ylabel="training return" if column == "train_return" else "forward speed (m/s)")
             if not ax.lines:
                 ax.text(0.5, 0.5, f"no {column} in these curve.csv files\n(trained before it was recorded)",
@@ -3557,13 +3777,13 @@ def fig_intensity(ctx):
                 if len(xs) < len(SIGMAS_TEST):
                     continue
                 x, y = np.concatenate(xs), np.concatenate(ys)
-                axis.scatter(x, y, s=4, alpha=0.4, color=ARCH_COLORS[arch], lw=0,
-                             label=ARCH_LABELS[arch] if field == "speeds" else None)
+                axis.scatter(x, y, s=4, alpha=0.4, color=ARCH[arch].color, lw=0,
+                             label=ARCH[arch].label if field == "speeds" else None)
                 params = fit_sigmoid(x, y) if field == "returns" else None
                 if params is not None:
                     grid = np.linspace(x.min(), x.max(), 200)
-                    axis.plot(grid, sigmoid(grid, *params), color=ARCH_COLORS[arch], label=ARCH_LABELS[arch])
-        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}", ylabel="return")
+                    axis.plot(grid, sigmoid(grid, *params), color=ARCH[arch].color, label=ARCH[arch].label)
+        ax.set(title=f"{ENV[e].label}, trained σ = {sigma}", ylabel="return")
         ax_speed.set(xlabel="perturbation ||p||", ylabel="forward speed (m/s)")
         ax_speed.axhline(STANDING_SPEED, color="k", lw=0.6, ls=":")
         legend(ax)
@@ -3608,14 +3828,14 @@ def fig_normalised(ctx):
                     dropped += sum(d for _, d in ratios)
                     clipped, n = clipped + int(((ratio < NORMALISED_CLIP[0]) | (ratio > NORMALISED_CLIP[1])).sum()), n + len(ratio)
                     data.append(np.clip(ratio, *NORMALISED_CLIP))
-                    labels.append(f"{ARCH_LABELS[arch]}\n{split} (σ {', '.join(map(str, tests))})")
+                    labels.append(f"{ARCH[arch].label}\n{split} (σ {', '.join(map(str, tests))})")
         if data:
             parts = ax.violinplot(data, showmedians=True)
             for body, label in zip(parts["bodies"], labels):
-                body.set_color(ARCH_COLORS["dmap" if label.startswith("DMAP") else "tcn"])
+                body.set_color(ARCH["dmap" if label.startswith("DMAP") else "tcn"].color)
             ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=6)
         ax.axhline(1.0, color="k", lw=0.6, ls="--")
-        ax.set(title=f"{ENV_LABELS[e]}, trained σ = {sigma}\n({clipped} of {n} ratios clipped to "
+        ax.set(title=f"{ENV[e].label}, trained σ = {sigma}\n({clipped} of {n} ratios clipped to "
                      f"[{NORMALISED_CLIP[0]:g}, {NORMALISED_CLIP[1]:g}]; {dropped} bodies with Oracle <= 0 left out)",
                ylabel="return / Oracle return")
     _require(missing, "Oracle-normalised rewards")
@@ -3647,9 +3867,9 @@ def fig_attention(ctx):
         K = np.mean([tr["K"].mean(0) for a in _counted(ctx, f"attention {e}", actors[e], len(bodies))
                      for tr in trace_bodies(a, e, bodies, ctx["episode_steps"])], axis=0)
         im = ax.imshow(K, aspect="auto", cmap="viridis")
-        ax.set_yticks(range(K.shape[0]), STATE_NAMES[e] + tuple(f"a: {n}" for n in ACTION_NAMES[e]), fontsize=6)
-        ax.set_xticks(range(K.shape[1]), ACTION_NAMES[e], rotation=60, ha="right", fontsize=6)
-        ax.set_title(f"{ENV_LABELS[e]}, σ = {sigma}: mean K\n({len(actors[e])} seeds × {len(bodies)} IID test bodies)",
+        ax.set_yticks(range(K.shape[0]), ENV[e].state_names + tuple(f"a: {n}" for n in ENV[e].action_names), fontsize=6)
+        ax.set_xticks(range(K.shape[1]), ENV[e].action_names, rotation=60, ha="right", fontsize=6)
+        ax.set_title(f"{ENV[e].label}, σ = {sigma}: mean K\n({len(actors[e])} seeds × {len(bodies)} IID test bodies)",
                      fontsize=8)
         fig.colorbar(im, ax=ax, fraction=0.05)
     return fig
@@ -3716,7 +3936,7 @@ def fig_umap(ctx):
     bodies = load_testset(e, sigma)[0][:max(3, ctx["analysis_bodies"])]
     traces = trace_bodies(actors[0], e, bodies, ctx["episode_steps"])
     ctx.get("log", lambda *_: None)(f"    umap: {len(traces)}/{len(traces)} episodes")
-    trajectories, method = embedded_trajectories(traces, len(STATE_NAMES[e]))
+    trajectories, method = embedded_trajectories(traces, len(ENV[e].state_names))
     q = {space: np.array([tangling(p).mean() for p in parts]) for space, parts in trajectories.items()}
     fig, axes = plt.subplots(1, 4, figsize=(13, 3))
     for ax, (space, parts) in zip(axes, trajectories.items()):
@@ -3725,7 +3945,7 @@ def fig_umap(ctx):
         ax.set(title=f"{space}, {method}", xticks=[], yticks=[])
         legend(ax, fontsize=6)
     attention = q["attention K(t)"]
-    for space, color in (("observations O(t)", ARCH_COLORS["dmap"]), ("actions A(t)", ARCH_COLORS["tcn"])):
+    for space, color in (("observations O(t)", ARCH["dmap"].color), ("actions A(t)", ARCH["tcn"].color)):
         axes[3].scatter(q[space], attention, s=8, color=color, label=space.split()[0])
     if len(attention):
         top = max(float(np.max(list(q.values()))), 1e-9)
@@ -3734,7 +3954,7 @@ def fig_umap(ctx):
                 title=f"tangling, per test body ({len(attention)} with > {T + 1} steps)")
     legend(axes[3], fontsize=6)
     note = "" if method == "UMAP" else " (umap-learn is not installed: PCA instead; pip install umap-learn)"
-    fig.suptitle(f"{ENV_LABELS[e]}, σ = {sigma}, DMAP seed {ctx['seeds'][0]}{note}")
+    fig.suptitle(f"{ENV[e].label}, σ = {sigma}, DMAP seed {ctx['seeds'][0]}{note}")
     return fig
 
 
@@ -3745,7 +3965,7 @@ def fig_limb_sweep(ctx):
     missing = []
     actors = {sigma: _actors(ctx, "ant", "dmap", sigma, missing) for sigma in sigmas}
     _require(missing, "ant limb sweep")
-    names = MORPHOLOGY_NAMES["ant"]
+    names = ENV["ant"].names
     legs = [n for n in names if n.endswith("_leg_length")]
     fractions = np.linspace(0, 1, ctx["sweep_points"])
     bodies = np.zeros((len(legs) * len(fractions), len(names)))
@@ -3753,9 +3973,8 @@ def fig_limb_sweep(ctx):
         bodies[i * len(fractions):(i + 1) * len(fractions), names.index(leg)] = -fractions
     fig, axes = plt.subplots(1, len(sigmas), figsize=(4 * len(sigmas), 2.8), sharey=True, squeeze=False)
     for ax, sigma in zip(axes[0], sigmas):
-        returns = np.array([np.concatenate([evaluate_bodies(a, "ant", bodies[i:i + EVAL_BATCH], [EVAL_SEED] * len(
-            bodies[i:i + EVAL_BATCH]), max_episode_steps=ctx["episode_steps"])["returns"]
-            for i in range(0, len(bodies), EVAL_BATCH)])
+        returns = np.array([np.concatenate([evaluate_bodies(a, "ant", bodies[chunk], [EVAL_SEED] * len(
+            bodies[chunk]), max_episode_steps=ctx["episode_steps"])["returns"] for chunk in body_chunks(len(bodies))])
             for a in _counted(ctx, f"limb sweep σ {sigma}", actors[sigma], len(bodies))])
         returns = returns.reshape(len(actors[sigma]), len(legs), len(fractions))
         for i, leg in enumerate(legs):
@@ -3795,9 +4014,9 @@ def fig_adaptation(ctx):
             # over the episodes still running in each window (a fallen body's windows are NaN)
             sem = np.nanstd(w, 0, ddof=1) / np.sqrt(np.maximum(np.isfinite(w).sum(0), 1))
             t = WINDOW * (np.arange(n) + 0.5)
-            ax.plot(t, mean, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch], marker="o", ms=2)
-            ax.fill_between(t, mean - sem, mean + sem, color=ARCH_COLORS[arch], alpha=0.25, lw=0)
-    axes[0].set(title=f"{ENV_LABELS[e]}: from rest, unseen body", xlabel="step", ylabel="COM speed (m/s)")
+            ax.plot(t, mean, color=ARCH[arch].color, label=ARCH[arch].label, marker="o", ms=2)
+            ax.fill_between(t, mean - sem, mean + sem, color=ARCH[arch].color, alpha=0.25, lw=0)
+    axes[0].set(title=f"{ENV[e].label}: from rest, unseen body", xlabel="step", ylabel="COM speed (m/s)")
     fig.suptitle(f"mean ± SEM over {len(actors['dmap'])} seeds × {len(bodies)} IID test bodies", fontsize=8)
     axes[1].axvline(steps // 2, color="k", lw=0.6, ls="--")
     axes[1].set(title="body switched mid-episode (set_morphology)", xlabel="step")
@@ -3810,14 +4029,14 @@ def fig_bodies(ctx):
     plt = _plt()
     fig, axes = plt.subplots(len(ENV_NAMES), 4, figsize=(8, 1.7 * len(ENV_NAMES)))
     for row, e in zip(axes, ENV_NAMES):
-        env = gym.make(GYM_IDS[e], sigma=0.5, render_mode="rgb_array")
+        env = gym.make(ENV[e].gym_id, sigma=0.5, render_mode="rgb_array")
         for col, ax in enumerate(row):
-            options = {"morphology": np.zeros(len(MORPHOLOGY_NAMES[e]))} if col == 0 else None
+            options = {"morphology": np.zeros(len(ENV[e].names))} if col == 0 else None
             with _quiet_stdout():
-                _, info = env.reset(seed=10 * ENV_NAMES.index(e) + col, options=options)
+                _, info = env.reset(seed=10 * ENV[e].key + col, options=options)
             ax.imshow(env.render())
             ax.set(xticks=[], yticks=[], title="stock" if col == 0 else f"||p|| = {np.linalg.norm(info['morphology']):.2f}")
-        row[0].set_ylabel(ENV_LABELS[e])
+        row[0].set_ylabel(ENV[e].label)
         env.close()
     return fig
 
@@ -3832,12 +4051,12 @@ def fig_paper(ctx):
     plt = _plt()
     fig, (ax, grid) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1, 1.5]})
     paper, artifacts, points = paper_results(), Artifacts(ctx["root"]), 0
-    for arch in ALL_ARCH_ORDER:
+    for arch in PAPER_ARCH_ORDER:
         xy = [(paper[e, sigma, t, arch][0], mean_sem(r)[0])
               for e in ctx["envs"] for sigma in ctx["sigmas"] for t in SIGMAS_TEST
-              if (r := artifacts.results(Cell(e, arch, sigma, 0), ctx["seeds"], t, ctx["n_bodies"], ctx["profile"]))]
+              if (r := artifacts.results(Point(e, arch, sigma), ctx["seeds"], t, ctx["n_bodies"], ctx["profile"]))]
         if xy:
-            ax.scatter(*zip(*xy), s=14, color=ARCH_COLORS[arch], label=ARCH_LABELS[arch])
+            ax.scatter(*zip(*xy), s=14, color=ARCH[arch].color, label=ARCH[arch].label)
             points += len(xy)
     if not points:
         raise MissingCells(f"ours against the paper: no evaluated cells of {', '.join(ctx['envs'])} at σ "
@@ -3862,11 +4081,11 @@ def fig_paper(ctx):
     for i, row in enumerate(rows):
         for j, c in enumerate(columns):
             v = row[c]
-            grid.text(j, i, (ARCH_LABELS[v["paper"]] if v["paper"] else "=") + ("" if not v["n"] else "\n" + (
-                ARCH_LABELS[v["ours"]] if v["ours"] else "=")), ha="center", va="center", fontsize=5)
-    grid.set_xticks(range(len(columns)), [f"{ENV_LABELS[e].replace(' ', chr(10))}\nσ {sigma}" for e, sigma in columns],
+            grid.text(j, i, (ARCH[v["paper"]].label if v["paper"] else "=") + ("" if not v["n"] else "\n" + (
+                ARCH[v["ours"]].label if v["ours"] else "=")), ha="center", va="center", fontsize=5)
+    grid.set_xticks(range(len(columns)), [f"{ENV[e].label.replace(' ', chr(10))}\nσ {sigma}" for e, sigma in columns],
                     fontsize=5)
-    grid.set_yticks(range(len(rows)), [" vs ".join(ARCH_LABELS[a] for a in PAIR_TABLES[label][0])
+    grid.set_yticks(range(len(rows)), [" vs ".join(ARCH[a].label for a in PAIR_TABLES[label][0])
                                        for label in PAIR_TABLES], fontsize=6)
     counts = {k: sum(v["agreement"] == k for row in rows for v in row.values()) for k in VERDICT_COLORS}
     grid.set_title(f"The paper's verdicts (top) and ours (below; '=': no difference at p < {P_BOLD:g}):\n"
@@ -3986,9 +4205,9 @@ def import_paper(repo_dir, commit):
 
 
 @cli.command()
-@click.option("--force", is_flag=True, help="Overwrite existing test sets (changes every result).")
+@click.option("--force", is_flag=True, help="Regenerate the existing test sets too (the same generator: the same bodies).")
 def testsets(force):
-    """Generate the fixed held-out test bodies (refuses to overwrite).
+    """Generate the fixed held-out test bodies that are missing (refuses to overwrite).
 
     Example: python dmap.py testsets --force
     """
@@ -4275,7 +4494,7 @@ def describe(env_name):
 
     Example: python dmap.py describe --env ant
     """
-    n_s, n_a, n_p = env_dims(env_name)
+    n_s, n_a, n_p = ENV[env_name].dims
     click.echo(f"{env_name}: N_S={n_s} N_A={n_a} morphology={n_p} history C x T = {n_s + n_a} x {T}")
     for arch in ARCH_NETS:
         actor, critic = build_nets(arch, env_name)
@@ -4286,108 +4505,10 @@ def describe(env_name):
 
 
 # =============================================================================================
-# 14. Appendix: the paper's values and the benchmarks
-# Owns the paper's published numbers (data for --compare-paper) and the `bench` measurements:
+# 14. Appendix: the authors' release and the benchmarks
+# Owns the import of the authors' test bodies and per-body returns, and the `bench` measurements:
 # ratios measured side by side in one run. Uses every section above.
 # =============================================================================================
-
-# The paper's published mean ± SEM (its Tables 1-8), typed in once as data for --compare-paper.
-# One row per (env, train sigma, test sigma); the columns are named by the header row, in the
-# paper's order.
-PAPER_RESULTS = """
-env        train test     rma      dmap   dmap-ne       tcn    oracle    simple
-ant          0.1 0.1   2138±16   2240±11   1966±18    932±45   2148±16   2164±17
-ant          0.1 0.3   1124±26   1105±26   1004±22    479±26   1078±27   1034±28
-ant          0.1 0.5    604±17    579±18    536±16    289±15    598±16    572±19
-ant          0.1 0.7    145±30    129±30    139±28    162±16    154±30    169±26
-ant          0.3 0.1    2103±6    2051±7    2015±6    238±12    2124±5   1671±20
-ant          0.3 0.3   1700±17   1623±19   1542±19    251±11   1723±18   1270±20
-ant          0.3 0.5    924±22    856±22    833±20     227±9    900±24    796±18
-ant          0.3 0.7    306±32    228±33    230±32    185±12    261±30    283±28
-ant          0.5 0.1    1667±5    1477±5    1347±7    692±30    1665±6    358±13
-ant          0.5 0.3   1428±11   1280±11   1133±11    620±26   1454±11    444±14
-ant          0.5 0.5    966±16    960±14    881±12    481±20    974±18    391±14
-ant          0.5 0.7    409±27    504±22    364±31    273±21    479±21    236±20
-half_cheetah 0.1 0.1   2197±16   2261±11   1493±15   2278±10   2203±17   1633±25
-half_cheetah 0.1 0.3   1159±38   1369±38    877±36   1426±36    966±43    825±36
-half_cheetah 0.1 0.5    216±49    374±52    137±46    475±51    100±48    208±41
-half_cheetah 0.1 0.7   -307±45   -142±48   -205±44   -147±48   -375±44   -225±42
-half_cheetah 0.3 0.1   1795±11    1900±9   1578±15    1719±8    1824±9   1704±11
-half_cheetah 0.3 0.3   1402±27   1577±22   1132±29   1540±20   1469±24   1412±22
-half_cheetah 0.3 0.5    822±42   1033±38    552±42   1117±35    892±43    787±40
-half_cheetah 0.3 0.7    350±48    453±47    151±45    462±45    250±50    267±45
-half_cheetah 0.5 0.1    748±23    816±12    718±18    466±33    834±17     601±7
-half_cheetah 0.5 0.3    697±23    788±15    660±22    603±27    766±21     585±9
-half_cheetah 0.5 0.5    595±26    669±23    507±29    553±27    668±24    482±19
-half_cheetah 0.5 0.7    399±30    443±30    303±33    373±31    364±33    312±27
-walker       0.1 0.1   1750±28   1229±24    337±16   1060±42   1780±26   1909±17
-walker       0.1 0.3    877±37    666±25    283±15    504±31    622±34    900±37
-walker       0.1 0.5    318±26    265±19    153±13    211±20    226±20    354±27
-walker       0.1 0.7    165±20    140±15    114±12    113±14    106±14    165±19
-walker       0.3 0.1    906±22     943±9    482±15    574±19   1028±21    846±12
-walker       0.3 0.3    836±23    893±11    470±16    518±19    908±23    691±17
-walker       0.3 0.5    487±23    518±20    239±14    342±18    491±24    388±18
-walker       0.3 0.7    248±18    289±19    171±14    219±16    267±19    221±16
-walker       0.5 0.1    746±13     949±7    533±17    702±16    783±14    468±12
-walker       0.5 0.3    722±14    887±11    490±17    716±16    787±13    484±13
-walker       0.5 0.5    579±17    743±15    341±17    584±18    625±17    397±14
-walker       0.5 0.7    374±17    504±19    207±15    418±19    424±18    318±14
-hopper       0.1 0.1   1859±19   1842±18    984±33   1762±16   1859±18   1807±25
-hopper       0.1 0.3   1044±34    857±33    536±27    960±36    947±33    760±35
-hopper       0.1 0.5    356±24    308±23    216±20    310±29    417±25    303±22
-hopper       0.1 0.7    217±19    208±19    160±15    206±24    219±18    188±18
-hopper       0.3 0.1   1683±16   1676±14    729±25   1591±12   1618±16    1351±9
-hopper       0.3 0.3   1267±27   1316±24    748±23   1368±20   1296±26   1121±18
-hopper       0.3 0.5    532±28    729±30    456±23    672±29    666±29    562±23
-hopper       0.3 0.7    329±24    443±27    334±21    382±26    371±26    342±21
-hopper       0.5 0.1   1169±13    1109±5    612±19    1272±8   1224±13    1002±7
-hopper       0.5 0.3    961±18    1102±8    675±19   1161±14   1070±16   1036±12
-hopper       0.5 0.5    730±21    953±15    482±20   1017±18    919±18    863±19
-hopper       0.5 0.7    428±21    591±23    342±19    643±25    558±22    576±22
-"""
-
-
-# The paper's bold marks in its four two-arch tables (tab:oracle_adapt, tab:dmap_ablation,
-# tab:simple_oracle, tab:tcn_dmap_iid): the arch a paired t-test found better at p < 0.001, or
-# "-" for no significant difference. One row per (table, sigma), IID; columns in ENV_NAMES order.
-PAPER_MARKS = """
-tab:oracle_adapt  0.1  -       -       -       -
-tab:oracle_adapt  0.3  -       oracle  oracle  -
-tab:oracle_adapt  0.5  -       oracle  oracle  oracle
-tab:dmap_ablation 0.1  dmap    dmap    dmap    dmap
-tab:dmap_ablation 0.3  dmap    dmap    dmap    dmap
-tab:dmap_ablation 0.5  dmap    dmap    dmap    dmap
-tab:simple_oracle 0.1  -       oracle  simple  -
-tab:simple_oracle 0.3  oracle  oracle  oracle  oracle
-tab:simple_oracle 0.5  oracle  oracle  oracle  oracle
-tab:tcn_dmap_iid  0.1  dmap    -       dmap    dmap
-tab:tcn_dmap_iid  0.3  dmap    -       dmap    tcn
-tab:tcn_dmap_iid  0.5  dmap    dmap    dmap    tcn
-"""
-
-
-def paper_marks():
-    """{(table label, env, sigma): the arch the paper marks better, or None}."""
-    out = {}
-    for line in PAPER_MARKS.strip().splitlines():
-        label, sigma, *marks = line.split()
-        for env_name, mark in zip(ENV_NAMES, marks, strict=True):
-            out[label, env_name, float(sigma)] = None if mark == "-" else mark
-    return out
-
-
-def paper_results():
-    """{(env, train sigma, test sigma, arch): (mean, sem)} of the paper."""
-    out = {}
-    header, *rows = PAPER_RESULTS.strip().splitlines()
-    archs = header.split()[3:]
-    for line in rows:
-        env_name, train_sigma, test_sigma, *cells = line.split()
-        for arch, cell in zip(archs, cells, strict=True):
-            mean, sem = cell.split("±")
-            out[env_name, float(train_sigma), float(test_sigma), arch] = (float(mean), float(sem))
-    return out
-
 
 # --- The authors' release: their test bodies and per-body returns ------------------------------
 # amathislab/dmap (MIT) ships each test body as an MJCF, pybullet_m/xmls/<env>/
@@ -4397,8 +4518,7 @@ def paper_results():
 AUTHORS_REPO = "amathislab/dmap"
 PAPER_RETURNS = ROOT / "artifacts" / "paper" / "returns.json"
 # Their file names' arch token -> ours (the names put env and arch in either order).
-AUTHORS_ARCHS = {"dmap_ne": "dmap-ne", "dmap": "dmap", "tcn": "tcn", "rma": "rma", "oracle": "oracle",
-                 "simple": "simple"}
+AUTHORS_ARCHS = {arch.replace("-", "_"): arch for arch in ARCH}
 AUTHORS_FILE = re.compile(rf"(?:({'|'.join(ENV_NAMES)})_)?({'|'.join(AUTHORS_ARCHS)})(?:_({'|'.join(ENV_NAMES)}))?"
                           r"_sigma_0(\d)_seed_(\d+)\.json")
 
@@ -4416,13 +4536,13 @@ def _segment_length(geom):
 
 
 def authors_body(env_name, xml_text):
-    """(p in MORPHOLOGY order, the largest spread within one parameter) of one authors' body:
+    """(p in its EnvSpec.morphology order, the largest spread within one parameter) of one authors' body:
     each parameter's ratio to the stock geom, minus 1 (radius for thickness, segment length for
     length), averaged over the geoms it drives; the spread says they agree."""
     ours = {g.get("name"): g for g in ET.fromstring(xml_text).iter("geom")}
     stock = {g.get("name"): g for g in _stock_tree(env_name).getroot().iter("geom")}
     p, spread = [], 0.0
-    for _, kind, names in MORPHOLOGY[env_name]:
+    for _, kind, names in ENV[env_name].morphology:
         measure = (lambda g: _vec(g.get("size"))[0]) if kind == "thickness" else _segment_length
         values = [measure(ours[n]) / measure(stock[n]) - 1.0 for n in names]
         p.append(float(np.mean(values)))
@@ -4527,7 +4647,7 @@ def bench_env(steps=3000, block=500, n_resets=20):
     """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
     lines = []
     for name in ENV_NAMES:
-        ours, stock = make_env(name, sigma=0.1), gym.make(STOCK_IDS[name])
+        ours, stock = make_env(name, sigma=0.1), gym.make(ENV[name].stock_id)
         acts = np.random.default_rng(0).uniform(-1, 1, (steps, ours.action_space.shape[0])).astype(np.float32)
         envs = {"ours": ours, "stock": stock}
         step_s, reset_s = {k: 0.0 for k in envs}, {k: 0.0 for k in envs}
@@ -4642,7 +4762,7 @@ def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"
             lines.append(f"conv fp32 {env_name:7s} {arch:4s} {path:7s}: conv1d {r['conv1d']:8.1f}/s, banded "
                          f"{r['banded']:8.1f}/s = {r['banded'] / r['conv1d']:.2f}x")
         lines.append(f"conv fp32 {env_name:7s} {arch:4s}: this CPU's rule picks {default_conv(arch)} "
-                     f"(banded where native bf16 is missing, for {', '.join(BANDED_FP32_ARCHS)})")
+                     f"(banded where native bf16 is missing, for {', '.join(a for a in ARCH if ARCH[a].banded)})")
     return lines
 
 
@@ -4687,7 +4807,7 @@ def kernel_seconds(fn, n=5):
 
 def bench_joint_controllers(env_name="ant", batch_size=256):
     """DMAP's N_A controllers as one bmm vs a Python loop of N_A separate MLPs (forward + backward)."""
-    n_s, n_a, _ = env_dims(env_name)
+    n_s, n_a, _ = ENV[env_name].dims
     sizes = [n_s + n_a + N_V, 32, 32, 2]
     grouped, loop = group_mlp(n_a, sizes), nn.ModuleList([mlp(sizes) for _ in range(n_a)])
     x = torch.randn(n_a, batch_size, sizes[0])
@@ -4740,7 +4860,7 @@ def bench_train(steps=3000, learning_starts=1000):
                                        log_every=steps, checkpoint_every=10 * steps, precision=precision, conv=conv)
             d = train(cfg, Path(tmp) / "-".join(map(str, run)), device="cpu", threads=1, progress=False,
                       log=lambda *_: None)
-            ours[run] = rate = steps / json.loads((d / "meta.json").read_text())["wall_s"]
+            ours[run] = rate = steps / json.loads((d / Artifacts.META).read_text())["wall_s"]
             target = {"bf16": 1.8, "banded": 1.25}.get("bf16" if precision == "bf16" else conv)
             versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32', 'conv1d']:.2f}x the fp32 Conv1d "
                       f"(target >= {target}x)" if target else "")
@@ -4752,8 +4872,8 @@ def bench_train(steps=3000, learning_starts=1000):
     except ImportError:
         return lines + ["stable-baselines3 is not installed (pip install stable-baselines3): no SB3 comparison"]
     for utd in (1.0, 0.1):
-        model = SB3SAC("MlpPolicy", gym.make(GYM_IDS["hopper"], sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
-                       buffer_size=REPLAY_SIZE["hopper"], learning_starts=learning_starts,
+        model = SB3SAC("MlpPolicy", gym.make(ENV["hopper"].gym_id, sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
+                       buffer_size=ENV["hopper"].replay_size, learning_starts=learning_starts,
                        batch_size=SAC_HPARAMS["batch_size"], tau=SAC_HPARAMS["tau"], gamma=SAC_HPARAMS["gamma"],
                        train_freq=round(1 / utd), gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
                        seed=0, device="cpu")
@@ -4783,9 +4903,8 @@ def bench_eval(env_name="half_cheetah", n_bodies=100, steps=1000):
     actor = build_nets("dmap", env_name)[0].eval().requires_grad_(False)
     bodies = load_testset(env_name, 0.3)[0][:n_bodies]
     t0 = time.perf_counter()
-    for i in range(0, n_bodies, EVAL_BATCH):
-        evaluate_bodies(actor, env_name, bodies[i:i + EVAL_BATCH], range(i, i + EVAL_BATCH),
-                        max_episode_steps=steps)
+    for chunk in body_chunks(n_bodies):
+        evaluate_bodies(actor, env_name, bodies[chunk], range(n_bodies)[chunk], max_episode_steps=steps)
     batched = n_bodies * steps / (time.perf_counter() - t0)
     t0 = time.perf_counter()
     for i in range(n_bodies):

@@ -44,19 +44,48 @@ def run_cli(*args, **kw):
 
 
 # ---------------------------------------------------------------------------------------------
+# 1. Constants and the records of the bodies and archs
+# ---------------------------------------------------------------------------------------------
+
+def test_every_body_and_arch_is_one_record_that_every_table_reads():
+    keys = [spec.key for spec in dmap.ENV.values()]
+    assert sorted(keys) == list(range(len(keys)))   # the test sets' streams: fixed, unique
+    for env_name, spec in dmap.ENV.items():
+        assert dmap.ENV_CLASSES[env_name].env_name == env_name and spec.gym_id in gym.registry
+        assert spec.dims == (len(spec.state_names), len(spec.action_names), len(spec.names))
+        assert gym.make(spec.gym_id).observation_space.shape == (spec.dims[0],)
+        for arch in dmap.TRAINABLE:   # a body with no table entry of its own is still priced
+            assert dmap._train_cpu_s(dmap.Cell(env_name, arch, 0.3, 0), "medium") > 0
+    assert dmap.ENV["ant"].replay_size == 1_000_000 and not dmap.ENV["ant"].prioritized
+    assert all(s.replay_size == 300_000 and s.prioritized for e, s in dmap.ENV.items() if e != "ant")
+    # the measured update times come back exactly on the bodies they were measured on
+    for arch, spec in dmap.ARCH.items():
+        if spec.update_s:
+            assert (dmap._update_s(arch, "hopper"), dmap._update_s(arch, "ant")) == pytest.approx(spec.update_s)
+    assert dmap.PAPER_ARCH_ORDER == ("rma", "dmap", "dmap-ne", "tcn", "oracle", "simple")   # the paper's columns
+    assert set(dmap.TRAINABLE) == set(dmap.ARCH_NETS) and dmap.ENCODER_ARCHS == ("tcn", "rma", "dmap")
+    ne, rma = dmap.Cell("hopper", "dmap-ne", 0.3, 1), dmap.Cell("hopper", "rma", 0.3, 1)
+    assert ne.source.arch == "dmap" and ne.needs is None and ne.trains == (ne.source,)
+    assert rma.source == rma and rma.needs.arch == "oracle" and rma.trains == (rma.needs, rma)
+    assert dmap.Cell("hopper", "tcn", 0.3, 1).point.seed(2) == dmap.Cell("hopper", "tcn", 0.3, 2)
+    with pytest.raises(dmap.DmapError, match="it is a DMAP cell evaluated by `python dmap.py ablate`"):
+        dmap.check_trainable("dmap-ne")
+
+
+# ---------------------------------------------------------------------------------------------
 # 2-3. I/O helpers, morphology and environments
 # ---------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize("env_name", ENVS)
 def test_check_env_passes(env_name):
-    check_env(gym.make(dmap.GYM_IDS[env_name], sigma=0.3).unwrapped, skip_render_check=False)
+    check_env(gym.make(dmap.ENV[env_name].gym_id, sigma=0.3).unwrapped, skip_render_check=False)
     check_env(dmap.make_env(env_name, sigma=0.3), skip_render_check=True)
 
 
 @pytest.mark.parametrize("env_name", ENVS)
 def test_zero_perturbation_replays_stock_env(env_name):
     """1000 steps of fixed random actions (resets included) match the stock env exactly."""
-    ours, stock = gym.make(dmap.GYM_IDS[env_name], sigma=0.0), gym.make(dmap.STOCK_IDS[env_name])
+    ours, stock = gym.make(dmap.ENV[env_name].gym_id, sigma=0.0), gym.make(dmap.ENV[env_name].stock_id)
     acts = np.random.default_rng(1).uniform(-1, 1, (1000, ours.action_space.shape[0])).astype(np.float32)
     o1, info = ours.reset(seed=7)
     o2, _ = stock.reset(seed=7)
@@ -84,7 +113,7 @@ def _shapes(client, body):
 
 
 def _loaded(env_name, p):
-    env = gym.make(dmap.GYM_IDS[env_name]).unwrapped
+    env = gym.make(dmap.ENV[env_name].gym_id).unwrapped
     env.reset(seed=0, options={"morphology": p})
     # joint noise would move the frames: read the geometry at zero joint angles
     for j in env.ordered_joints:
@@ -99,14 +128,14 @@ def test_loaded_body_has_the_perturbed_geometry(env_name):
     getCollisionShapeData crashes PyBullet 3.2.7 on MJCF capsules, so the shapes are read from
     getVisualShapeData (built from the same geoms) and the segment ends from link frames.
     """
-    n = len(dmap.MORPHOLOGY_NAMES[env_name])
+    n = len(dmap.ENV[env_name].names)
     p = np.linspace(-0.45, 0.45, n)[np.random.default_rng(3).permutation(n)]
     _, (stock_shapes, stock_frames) = _loaded(env_name, np.zeros(n))
     _, (shapes, frames) = _loaded(env_name, p)
     root = dmap._stock_tree(env_name).getroot()
     body_of = {g.get("name"): (b.get("name"), list(b.findall("geom")).index(g))
                for b in root.iter("body") for g in b.findall("geom")}
-    for (name, kind, geoms), value in zip(dmap.MORPHOLOGY[env_name], p):
+    for (name, kind, geoms), value in zip(dmap.ENV[env_name].morphology, p):
         for geom in geoms:
             body, k = body_of[geom]
             link = body if body in shapes else next(iter(shapes))  # the root body is the base
@@ -123,7 +152,7 @@ def test_loaded_body_has_the_perturbed_geometry(env_name):
                       ("link0_18", "link0_20", "back_right_leg_length")],
               "half_cheetah": [("link0_6", "link0_12", "torso_length")]}[env_name]
     for a, b, name in chains:
-        value = p[dmap.MORPHOLOGY_NAMES[env_name].index(name)]
+        value = p[dmap.ENV[env_name].names.index(name)]
         d, d0 = np.linalg.norm(frames[a] - frames[b]), np.linalg.norm(stock_frames[a] - stock_frames[b])
         assert d == pytest.approx(d0 * (1 + value), rel=1e-5), (a, b, name)
 
@@ -131,12 +160,12 @@ def test_loaded_body_has_the_perturbed_geometry(env_name):
 @pytest.mark.parametrize("env_name", ["hopper", "walker"])
 def test_body_starts_standing_on_the_floor(env_name):
     """The lift keeps the lowest point at the stock height: longer legs raise the torso."""
-    n = len(dmap.MORPHOLOGY_NAMES[env_name])
+    n = len(dmap.ENV[env_name].names)
     longer, shorter = np.zeros(n), np.zeros(n)
     longer[3], shorter[3] = 0.4, -0.4
     (_, lift_up), (_, lift_down) = dmap.perturbed_mjcf(env_name, longer), dmap.perturbed_mjcf(env_name, shorter)
     assert lift_up == pytest.approx(0.4 * 0.95) and lift_down == pytest.approx(-0.4 * 0.95)
-    env = gym.make(dmap.GYM_IDS[env_name]).unwrapped
+    env = gym.make(dmap.ENV[env_name].gym_id).unwrapped
     env.reset(seed=0, options={"morphology": longer})
     assert env.robot.initial_z == pytest.approx(1.25 + 0.38, abs=1e-6)
 
@@ -144,14 +173,14 @@ def test_body_starts_standing_on_the_floor(env_name):
 @pytest.mark.parametrize("env_name", ENVS)
 def test_sampling_range_variety_and_seeding(env_name):
     for sigma in (0.1, 0.5):
-        env = gym.make(dmap.GYM_IDS[env_name], sigma=sigma)
+        env = gym.make(dmap.ENV[env_name].gym_id, sigma=sigma)
         ps = [env.reset(seed=5 if i == 0 else None)[1]["morphology"] for i in range(8)]
         ps = np.array(ps)
         assert np.all(np.abs(ps) <= sigma) and len({tuple(p) for p in ps}) == len(ps)
         if env_name == "half_cheetah" and sigma >= 0.5:
-            limbs = [dmap.MORPHOLOGY_NAMES[env_name].index(n) for n in dmap.CHEETAH_LIMBS]
+            limbs = [dmap.ENV[env_name].names.index(n) for n in dmap.CHEETAH_LIMBS]
             assert ps[:, limbs].min() >= -0.3
-        again = gym.make(dmap.GYM_IDS[env_name], sigma=sigma)
+        again = gym.make(dmap.ENV[env_name].gym_id, sigma=sigma)
         qs = [again.reset(seed=5 if i == 0 else None)[1]["morphology"] for i in range(8)]
         np.testing.assert_array_equal(ps, np.array(qs))
 
@@ -160,7 +189,7 @@ def test_cheetah_clip_only_from_sigma_05():
     rng = np.random.default_rng(0)
     low = dmap.sample_morphology("half_cheetah", 0.3, rng, n=2000)
     high = dmap.sample_morphology("half_cheetah", 0.7, rng, n=2000)
-    limbs = [dmap.MORPHOLOGY_NAMES["half_cheetah"].index(n) for n in dmap.CHEETAH_LIMBS]
+    limbs = [dmap.ENV["half_cheetah"].names.index(n) for n in dmap.CHEETAH_LIMBS]
     others = [i for i in range(7) if i not in limbs]
     assert low.min() < -0.29 and high[:, limbs].min() == -0.3 and high[:, others].min() < -0.6
 
@@ -170,8 +199,8 @@ def test_bad_input_is_one_clear_error():
         dmap.make_env("mouse")
     for sigma in (1.0, -0.1, 2):
         with pytest.raises(ValueError, match=r"sigma must lie in \[0, 1\)"):
-            gym.make(dmap.GYM_IDS["hopper"], sigma=sigma)
-    env = gym.make(dmap.GYM_IDS["hopper"])
+            gym.make(dmap.ENV["hopper"].gym_id, sigma=sigma)
+    env = gym.make(dmap.ENV["hopper"].gym_id)
     with pytest.raises(ValueError, match="needs 5 values"):
         env.reset(options={"morphology": [0.1, 0.2]})
     with pytest.raises(ValueError, match=r"in \[-1, 1\]"):
@@ -197,7 +226,7 @@ def test_gait_fields_a_body_at_rest_has_speed_zero_and_a_pushed_body_moves():
 
 
 def test_amputated_limb_is_still_a_valid_body():
-    env = gym.make(dmap.GYM_IDS["ant"])
+    env = gym.make(dmap.ENV["ant"].gym_id)
     p = np.zeros(9)
     p[5] = -1.0  # front left leg at a 1 % stub
     env.reset(seed=0, options={"morphology": p})
@@ -208,13 +237,13 @@ def test_amputated_limb_is_still_a_valid_body():
 
 @pytest.mark.parametrize("env_name", ENVS)
 def test_set_morphology_switches_mid_episode(env_name):
-    env = gym.make(dmap.GYM_IDS[env_name], sigma=0.1)
+    env = gym.make(dmap.ENV[env_name].gym_id, sigma=0.1)
     env.reset(seed=2)
     for _ in range(20):
         env.step(np.full(env.action_space.shape, 0.1, np.float32))
     u = env.unwrapped
     angles = [j.get_position() for j in u.ordered_joints]
-    p2 = np.full(len(dmap.MORPHOLOGY_NAMES[env_name]), 0.25)
+    p2 = np.full(len(dmap.ENV[env_name].names), 0.25)
     contacts = u.robot.feet_contact.copy()
     u.set_morphology(p2)
     np.testing.assert_allclose([j.get_position() for j in u.ordered_joints], angles, atol=1e-9)
@@ -239,7 +268,7 @@ def test_a_switched_body_is_seen_at_once_and_weighed_anew():
     dmap.com_xy(env)
     old_masses = u._masses[1].copy()
     history = env._obs()["history"]
-    obs = env.set_morphology(np.full(len(dmap.MORPHOLOGY_NAMES["hopper"]), 0.4))
+    obs = env.set_morphology(np.full(len(dmap.ENV["hopper"].names), 0.4))
     np.testing.assert_array_equal(obs["state"], u.robot.calc_state().astype(np.float32))
     np.testing.assert_array_equal(obs["history"], history)
     dmap.com_xy(env)
@@ -253,7 +282,7 @@ def test_a_switched_body_is_seen_at_once_and_weighed_anew():
 
 def test_no_temp_files_left_behind():
     before = body_files()
-    env = gym.make(dmap.GYM_IDS["walker"], sigma=0.5)
+    env = gym.make(dmap.ENV["walker"].gym_id, sigma=0.5)
     for i in range(5):
         env.reset(seed=i)
     env.unwrapped.set_morphology(np.zeros(5))
@@ -262,9 +291,9 @@ def test_no_temp_files_left_behind():
 
 def _build_and_read(args):
     env_name, value = args
-    p = np.full(len(dmap.MORPHOLOGY_NAMES[env_name]), value)
+    p = np.full(len(dmap.ENV[env_name].names), value)
     radii = []
-    env = gym.make(dmap.GYM_IDS[env_name]).unwrapped
+    env = gym.make(dmap.ENV[env_name].gym_id).unwrapped
     for _ in range(15):
         env.reset(options={"morphology": p})
         radii.append(sorted(r for shapes in _shapes(env._p, env.robot.objects[0])[0].values()
@@ -287,7 +316,7 @@ def test_committed_testsets_are_the_generated_ones():
         for sigma in dmap.SIGMAS_TEST:
             assert dmap.testset_path(env_name, sigma).read_text() == dmap.make_testset(env_name, sigma)
             bodies, checksum = dmap.load_testset(env_name, sigma)
-            assert bodies.shape == (100, len(dmap.MORPHOLOGY_NAMES[env_name]))
+            assert bodies.shape == (100, len(dmap.ENV[env_name].names))
             assert np.abs(bodies).max() <= sigma and len(checksum) == 64
 
 
@@ -349,7 +378,7 @@ def test_an_eval_on_the_papers_bodies_is_its_own_file_and_compares_body_by_body(
     assert paper.name == "eval_sigma0.3_bodies2_paper.json" and ours.read_bytes() == before
     assert json.loads(paper.read_text())["testset"] == "paper"
     artifacts = dmap.Artifacts(tmp_path)
-    got = {t: artifacts.results(cell, [0], 0.3, 2, testset=t)[0] for t in dmap.TESTSETS}
+    got = {t: artifacts.results(cell.point, [0], 0.3, 2, testset=t)[0] for t in dmap.TESTSETS}
     assert not np.array_equal(got["ours"], got["paper"])                 # other bodies, other returns
     table = dmap.build_table("tab:ood_sigma_03", tmp_path, ["hopper"], [0.3], [0], "smoke", 2, True, "paper")
     c = table["rows"][1][-1][0]                                          # Hopper σ=0.3, Simple
@@ -376,6 +405,7 @@ def test_testset_missing_or_edited_is_refused(tmp_path, monkeypatch):
     path.unlink()
     with pytest.raises(dmap.DmapError, match="is missing"):
         dmap.load_testset("hopper", 0.3)
+    assert dmap.write_testsets() == [path] and path.read_text() == text   # only the missing one, the same bodies
     with pytest.raises(dmap.DmapError, match="pass --force"):
         dmap.write_testsets()
     dmap.write_testsets(force=True)
@@ -416,7 +446,7 @@ def lin(a, b):
 
 def expected_params(env_name):
     """Parameter counts from the layer sizes of the paper's table (hand-written, not read from code)."""
-    n_s, n_a, n_p = dmap.env_dims(env_name)
+    n_s, n_a, n_p = dmap.ENV[env_name].dims
     conv32 = lin(3 * 32, 32) * 2                       # conv layers 2 and 3, 32 -> 32 filters, k=3
     tcn_encoder = lin(n_s + n_a, 128) + lin(128, 32) + lin(5 * 32, 32) + conv32 + lin(3 * 32, 4)
     oracle_encoder = lin(n_p, 256) + lin(256, 128) + lin(128, 4)
@@ -480,7 +510,7 @@ def authors_released_attention(f, key, value, b, c, n_a, n_v):
 
 def test_released_attention_is_the_authors_computation():
     torch.manual_seed(0)
-    actor = dmap.DMAPActor(*dmap.env_dims("hopper"), attention="released")
+    actor = dmap.DMAPActor(*dmap.ENV["hopper"].dims, attention="released")
     obs = obs_batch("hopper", b=2)
     K, E = actor.attention(obs["history"])
     b, c, t = obs["history"].shape
@@ -488,7 +518,7 @@ def test_released_attention_is_the_authors_computation():
     expected = authors_released_attention(f, actor.key, actor.value, b, c, 3, dmap.N_V)
     torch.testing.assert_close(E, expected, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(K.sum(1), torch.ones(b, 3))             # still sums to 1 per joint
-    formula = dmap.DMAPActor(*dmap.env_dims("hopper"))
+    formula = dmap.DMAPActor(*dmap.ENV["hopper"].dims)
     formula.load_state_dict(actor.state_dict())                         # same weights, other K
     assert not torch.allclose(formula.attention(obs["history"])[1], E)
 
@@ -775,7 +805,7 @@ def test_a_sum_tree_write_with_repeated_slots_keeps_each_slots_last_value():
 
 def test_replay_stores_each_transition_once():
     replay = dmap.Replay("ant", 2, 20_000, prioritized=False)
-    n_s, n_a, n_p = dmap.env_dims("ant")
+    n_s, n_a, n_p = dmap.ENV["ant"].dims
     raw = (2 * n_s + n_a + 2 + n_p) * 4  # s, s', a, r, done, p as float32
     assert replay.nbytes() / 20_000 <= 2 * raw
 
@@ -901,6 +931,21 @@ def test_env_workers_die_with_a_killed_trainer_and_print_nothing(tmp_path):
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_signal_during_the_final_save_writes_the_cell_and_still_stops(tmp_path, monkeypatch):
+    real = dmap.finish_cell
+
+    def save_then_sigterm(*args, **kw):   # the signal lands while the cell's files are written
+        os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args, **kw)
+    monkeypatch.setattr(dmap, "finish_cell", save_then_sigterm)
+    with pytest.raises(dmap.Interrupted, match="during the final save; the cell is complete") as stop:
+        dmap.train(smoke_cfg(), tmp_path, progress=False, log=lambda *_: None)
+    assert stop.value.signum == signal.SIGTERM   # the CLI exits 143
+    d = dmap.Artifacts(tmp_path).dir(smoke_cfg().cell)
+    assert (d / "meta.json").exists() and not (d / "checkpoint.pt").exists()
+    dmap.Artifacts(tmp_path).intact(smoke_cfg().cell)
+
+
 def test_starting_env_workers_leaves_the_trainers_own_signals_and_life_alone():
     """AsyncVectorEnv builds one env in the trainer for its spaces: the worker setup must not run
     there (it made the trainer ignore SIGTERM and die with its parent shell, e.g. under nohup)."""
@@ -1183,7 +1228,7 @@ def test_traces_come_from_the_same_batched_episodes_as_eval(trained_cells):
     plain = dmap.evaluate_bodies(actor, "hopper", bodies, range(3), max_episode_steps=80)
     traced = dmap.evaluate_bodies(actor, "hopper", bodies, range(3), max_episode_steps=80, trace=True)
     assert np.array_equal(plain["returns"], traced["returns"])
-    n_s, n_a, _ = dmap.env_dims("hopper")
+    n_s, n_a, _ = dmap.ENV["hopper"].dims
     for tr, ret, length in zip(traced["traces"], plain["returns"], plain["lengths"]):
         assert tr["reward"].sum() == pytest.approx(ret) and len(tr["speed"]) == length
         assert tr["x"].shape == (length, n_s + n_a) and tr["K"].shape == (length, n_s + n_a, n_a)
@@ -1253,7 +1298,7 @@ def test_a_broken_cell_is_named_shown_missing_and_never_retrained(trained_cells,
     assert "broken: hopper/dmap/sigma0.3/seed0: " in out.stderr and "2 cells are broken" in out.stderr
     assert "python dmap.py train --env hopper --arch rma --sigma 0.3 --seed 0 --profile smoke --force" in out.stderr
     assert before == {c: (art.dir(c) / "policy.pt").read_bytes() for c in (dm, rma)}      # never retrained
-    assert art.results(dm, [0], 0.3, 1, "smoke") == {} and art.results(orc, [0], 0.3, 1, "smoke")
+    assert art.results(dm.point, [0], 0.3, 1, "smoke") == {} and art.results(orc.point, [0], 0.3, 1, "smoke")
     # an eval file of another cell, with lists of unequal lengths, or a NaN is evaluated again
     p = art.eval_path(orc, 0.3, 1)
     good = json.loads(p.read_text())
@@ -1262,7 +1307,7 @@ def test_a_broken_cell_is_named_shown_missing_and_never_retrained(trained_cells,
                      ({**good, "speeds": [float("nan")]}, "not finite"),
                      ({**good, "testset_sha256": "0" * 64}, "evaluated on another test set")):
         p.write_text(json.dumps(bad))
-        assert art.results(orc, [0], 0.3, 1, "smoke") == {}
+        assert art.results(orc.point, [0], 0.3, 1, "smoke") == {}
         lines = []
         assert dmap.evaluate_cell(root, orc, [0.3], n_bodies=1, log=lines.append) == [p]
         assert why in lines[0] and "evaluating it again" in lines[0]
@@ -1351,7 +1396,7 @@ def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
     assert tests[1] == "Hopper σ = 0.3: DMAP − TCN = +14 per body, p = 1.3e-09 (2 seed(s) paired)"
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 2.0})   # a small gap: p > 0.001, no bold
     table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
-    res = [dmap.Artifacts(tmp_path).results(dmap.Cell("hopper", a, 0.3, 0), [0, 1], 0.3) for a in ("tcn", "dmap")]
+    res = [dmap.Artifacts(tmp_path).results(dmap.Point("hopper", a, 0.3), [0, 1], 0.3) for a in ("tcn", "dmap")]
     assert dmap.paired_test(*res)[1] > 1e-3 and not any(bold for _, bold in table["rows"][0])
     compared = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
     assert "(paper 1368 ± 20)" in dmap.cell_text(compared["rows"][0][1][0])   # the paper's Hopper TCN at sigma 0.3
@@ -1391,13 +1436,13 @@ def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
 def test_only_evals_of_the_policy_now_in_a_cell_and_of_the_profiles_config_count(tmp_path):
     cell, artifacts = dmap.Cell("hopper", "simple", 0.3, 0), dmap.Artifacts(tmp_path)
     _write_eval(tmp_path, cell, 0.3, returns=[900.0] * 100)
-    assert artifacts.results(cell, [0], 0.3, profile="smoke")
+    assert artifacts.results(cell.point, [0], 0.3, profile="smoke")
     _stand_in_cell(tmp_path, cell, "smoke", env_steps=1200)   # retrained with an override: its eval is stale
-    assert not artifacts.results(cell, [0], 0.3) and artifacts.trained(cell) is not None
+    assert not artifacts.results(cell.point, [0], 0.3) and artifacts.trained(cell) is not None
     _write_eval(tmp_path, cell, 0.3, returns=[900.0] * 100)
     d = artifacts.dir(cell)
     (d / "config.json").write_text(json.dumps(dmap.TrainConfig.for_cell(cell, "smoke", env_steps=1200).as_dict()))
-    assert artifacts.results(cell, [0], 0.3) and not artifacts.results(cell, [0], 0.3, profile="smoke")
+    assert artifacts.results(cell.point, [0], 0.3) and not artifacts.results(cell.point, [0], 0.3, profile="smoke")
     assert artifacts.trained(cell, "smoke") is None   # another budget under the same profile name
     (d / "config.json").write_text(json.dumps(dmap.TrainConfig.for_cell(cell, "smoke").as_dict() | {"precision": "bf16"}))
     assert artifacts.trained(cell, "smoke") is not None   # precision is no budget
@@ -1942,7 +1987,7 @@ def test_verify_passes_on_committed_cells_and_names_each_broken_file(tmp_path, m
     out = run_cli("verify", "--bodies", "0", "--artifacts", str(tmp_path))
     fails = [line for line in out.stderr.splitlines() if line.startswith("FAIL")]
     assert out.returncode == 1 and len(fails) == 1 and str(edited) in fails[0] and "checksum" in fails[0]
-    assert not dmap.Artifacts(tmp_path).results(dmap.Cell("hopper", "simple", 0.3, 0), [0], 0.1)   # never counted
+    assert not dmap.Artifacts(tmp_path).results(dmap.Point("hopper", "simple", 0.3), [0], 0.1)   # never counted
     edited.write_text(good)
     shutil.copy(seed1 / "policy.pt", seed0 / "policy.pt")                 # a swapped policy
     out = run_cli("verify", "--bodies", "0", "--artifacts", str(tmp_path))
