@@ -2442,7 +2442,7 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
             log(f"{d}: already trained with this config, skipped (--force retrains)")
             return d
         if ARCH[cfg.arch].phase2:
-            return train_rma(cfg, root, d, status, device, threads, progress, log)
+            return train_rma(cfg, artifacts, d, status, device, threads, progress, log)
         return train_sac(cfg, d, status, device, threads, progress, log)
 
 
@@ -2565,7 +2565,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     return d
 
 
-def train_rma(cfg, root, d, status, device, threads, progress, log):
+def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
     """RMA phase 2 (paper: "The morphology encoding can be regressed from experience"): regress a
     TCN adapter onto the frozen Oracle's z(p), on histories
     the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first.
@@ -2573,10 +2573,10 @@ def train_rma(cfg, root, d, status, device, threads, progress, log):
     device = _started(cfg, device, threads)
     oracle_cfg = dataclasses.replace(cfg, arch="oracle", precision=default_precision("oracle", device), conv=None,
                                      **{f.name: None for f in dataclasses.fields(cfg) if f.name.startswith("rma_")})
-    oracle_dir = Artifacts(root).dir(cfg.cell.needs)
-    if Artifacts(root).trained(cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
+    oracle_dir = artifacts.dir(cfg.cell.needs)
+    if artifacts.trained(cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
-        train(oracle_cfg, root, device, threads, False, progress, log)
+        train(oracle_cfg, artifacts.root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
     oracle_sha = json.loads((oracle_dir / Artifacts.META).read_text())["policy_sha256"]
     actor = RMAActor(*ENV[cfg.env].dims, precision=cfg.precision, conv=cfg.conv)
@@ -3148,11 +3148,11 @@ def _heartbeat(root, cells, profile, log, every):
     import threading
     done, busy = threading.Event(), threading.Lock()
     # what filling the cells trains: dmap-ne's DMAP cell, RMA's Oracle cell too, each once
-    trained = list(dict.fromkeys(t for c in cells for t in c.trains))
+    trained, artifacts = list(dict.fromkeys(t for c in cells for t in c.trains)), Artifacts(root)
 
     def beat_once(since):
         for c in trained:
-            d = Artifacts(root).dir(c)
+            d = artifacts.dir(c)
             with contextlib.suppress(OSError):
                 if (d / Artifacts.CURVE).stat().st_mtime >= since and (
                         p := training_progress(d, TrainConfig.for_cell(c, profile))):
@@ -3595,14 +3595,15 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     check_positive("jobs", jobs)
     check_positive("cpus-per-cell", cpus_per_cell)
     cells = [Cell(e, a, s, k) for e in envs for a in archs for s in sigmas for k in seeds]
-    before = {c: Artifacts(root).state(c, profile, n_bodies, testset) for c in cells}
+    artifacts = Artifacts(root)
+    before = {c: artifacts.state(c, profile, n_bodies, testset) for c in cells}
     counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing", "broken")}
-    broken = {c: Artifacts(root).problem(c) for c in cells if before[c] == "broken"}
+    broken = {c: artifacts.problem(c) for c in cells if before[c] == "broken"}
     missing = [c for c in cells if before[c] == "missing"]
     measured = measured_train_s(root, profile)
     priced = {(c.source.env, c.source.arch) for c in missing} & set(measured)
     cpu_h = estimate_cpu_s(missing, profile, n_bodies,
-                           trained=lambda c: Artifacts(root).trained(c, profile) is not None, measured=measured) / 3600
+                           trained=lambda c: artifacts.trained(c, profile) is not None, measured=measured) / 3600
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
         f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill"
@@ -3674,7 +3675,7 @@ def _trained(ctx, env_name, arch, sigma):
     found, missing = {}, []
     for seed in ctx["seeds"]:
         cell = Cell(env_name, arch, sigma, seed)
-        d = Artifacts(ctx["root"]).trained(cell, ctx["profile"])
+        d = ctx["artifacts"].trained(cell, ctx["profile"])
         (found.__setitem__(seed, d) if d is not None else missing.append(cell.label))
     return found, missing
 
@@ -3688,7 +3689,7 @@ def _require(missing, what):
 
 def _per_body(ctx, env_name, arch, sigma, test_sigma, missing, field="returns"):
     """Per-body mean return (or speed, ...) over the asked seeds (None if any seed is missing)."""
-    res = Artifacts(ctx["root"]).results(Point(env_name, arch, sigma), ctx["seeds"], test_sigma, ctx["n_bodies"],
+    res = ctx["artifacts"].results(Point(env_name, arch, sigma), ctx["seeds"], test_sigma, ctx["n_bodies"],
                                          ctx["profile"], field)
     lost = [Cell(env_name, arch, sigma, k).label + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
     missing += lost
@@ -4050,7 +4051,7 @@ def fig_paper(ctx):
     the four two-arch tables (every env and σ) coloured agree / disagree / untested."""
     plt = _plt()
     fig, (ax, grid) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1, 1.5]})
-    paper, artifacts, points = paper_results(), Artifacts(ctx["root"]), 0
+    paper, artifacts, points = paper_results(), ctx["artifacts"], 0
     for arch in PAPER_ARCH_ORDER:
         xy = [(paper[e, sigma, t, arch][0], mean_sem(r)[0])
               for e in ctx["envs"] for sigma in ctx["sigmas"] for t in SIGMAS_TEST
@@ -4072,7 +4073,7 @@ def fig_paper(ctx):
     columns = [(e, sigma) for e in ENV_NAMES for sigma in SIGMAS_TRAIN]
     rows = []
     for label in PAIR_TABLES:
-        table = build_table(label, ctx["root"], ENV_NAMES, SIGMAS_TRAIN, ctx["seeds"], ctx["profile"],
+        table = build_table(label, ctx["artifacts"].root, ENV_NAMES, SIGMAS_TRAIN, ctx["seeds"], ctx["profile"],
                             ctx["n_bodies"], compare_paper=True)
         rows.append({(v["env"], v["sigma"]): v for v in table["verdicts"]})
     from matplotlib.colors import to_rgb
@@ -4438,7 +4439,7 @@ def figures(which, profile, envs, sigmas, seeds, n_bodies, analysis_bodies, epis
 
     Example: python dmap.py figures --envs hopper --sigmas 0.3 --seeds 0-2 --which curves,attention
     """
-    ctx = {"root": check_artifacts(artifacts), "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
+    ctx = {"artifacts": Artifacts(check_artifacts(artifacts)), "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
            "sigmas": _list(sigmas, float, SIGMAS_TRAIN, "sigma"), "seeds": _list(seeds, int, what="seed"),
            "n_bodies": n_bodies, "analysis_bodies": analysis_bodies, "episode_steps": episode_steps,
            "sweep_points": sweep_points, "log": click.echo}

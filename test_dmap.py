@@ -1872,7 +1872,7 @@ def test_every_figure_builds_from_a_smoke_grid(figure_grid):
 
 
 def test_the_limb_sweep_draws_a_panel_per_training_sigma_and_names_a_missing_one(figure_grid, tmp_path):
-    ctx = {"root": str(figure_grid), "profile": "smoke", "seeds": [0], "sweep_points": 2, "episode_steps": 30}
+    ctx = {"artifacts": dmap.Artifacts(figure_grid), "profile": "smoke", "seeds": [0], "sweep_points": 2, "episode_steps": 30}
     fig = dmap.fig_limb_sweep({**ctx, "sigmas": [0.3]})
     assert len(fig.axes) == 1 and len(fig.axes[0].lines) >= 4   # one curve per leg
     with pytest.raises(dmap.MissingCells, match="ant/dmap/sigma0.5/seed0"):
