@@ -799,7 +799,8 @@ def write_testsets(force=False):
     paths = {(e, s): testset_path(e, s) for e in ENV_NAMES for s in SIGMAS_TEST}
     todo = {k: p for k, p in paths.items() if force or not p.exists()}
     if not todo:
-        raise DmapError(f"all {len(paths)} test set files exist (e.g. {paths[ENV_NAMES[0], SIGMAS_TEST[0]].relative_to(ROOT)}); "
+        first = next(iter(paths.values())).relative_to(ROOT)
+        raise DmapError(f"all {len(paths)} test set files exist (e.g. {first}); "
                         "they are fixed for every result: pass --force to regenerate them anyway")
     for (e, s), path in todo.items():
         write_atomic(path, make_testset(e, s))
@@ -2101,28 +2102,28 @@ class Artifacts:
     def status(self, cfg):
         """'done', 'resume' or 'new' for training cfg's cell; a stored config that differs is refused."""
         d = self.dir(cfg.cell)
-        for name, stored in ((Artifacts.CONFIG, d / Artifacts.CONFIG), (Artifacts.CHECKPOINT, d / Artifacts.CHECKPOINT)):
+        for name, stored in ((self.CONFIG, d / self.CONFIG), (self.CHECKPOINT, d / self.CHECKPOINT)):
             if not stored.exists():
                 continue
-            old = read_json(stored, "retrain the cell with --force") if name == Artifacts.CONFIG \
+            old = read_json(stored, "retrain the cell with --force") if name == self.CONFIG \
                 else _torch_load(stored)["config"]
             wanted = cfg.as_dict()
             diff = config_diff(old, wanted)
             if diff:
                 shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
                 raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
-            if name == Artifacts.CONFIG and (d / Artifacts.META).exists():
+            if name == self.CONFIG and (d / self.META).exists():
                 self.intact(cfg.cell)
                 return "done"
-        return "resume" if (d / Artifacts.CHECKPOINT).exists() else "new"
+        return "resume" if (d / self.CHECKPOINT).exists() else "new"
 
     def retrain(self, cfg):
         """--force: 'resume' an unfinished run of exactly cfg (a forced run that was stopped:
         the same command resumes it); else remove the cell's weights, curve, checkpoint and eval
         files (meta.json first: it marks the cell done) and start 'new'."""
         d = self.dir(cfg.cell)
-        checkpoint = d / Artifacts.CHECKPOINT
-        if checkpoint.exists() and not (d / Artifacts.META).exists():
+        checkpoint = d / self.CHECKPOINT
+        if checkpoint.exists() and not (d / self.META).exists():
             with contextlib.suppress(DmapError):   # a corrupt checkpoint is discarded below
                 if not config_diff(_torch_load(checkpoint)["config"], cfg.as_dict()):
                     return "resume"
@@ -2153,7 +2154,7 @@ class Artifacts:
                     break
             f.close()
             d.mkdir(parents=True, exist_ok=True)
-        for leftover in d.glob(f".{Artifacts.CHECKPOINT}.*.tmp"):   # from a trainer killed mid-write (SIGKILL): ~300 MB
+        for leftover in d.glob(f".{self.CHECKPOINT}.*.tmp"):   # from a trainer killed mid-write (SIGKILL): ~300 MB
             leftover.unlink(missing_ok=True)              # (only trainers, holding this lock, write them)
         with f:
             try:
@@ -2172,9 +2173,9 @@ class Artifacts:
         is wrong."""
         d = self.dir(cell.source)
         meta, _ = check_policy_file(d)
-        config = read_json(d / Artifacts.CONFIG, "retrain the cell with --force")
-        check_config_types(d / Artifacts.CONFIG, config)
-        oracle = self.dir(cell.source.needs) / Artifacts.META if cell.source.needs else None
+        config = read_json(d / self.CONFIG, "retrain the cell with --force")
+        check_config_types(d / self.CONFIG, config)
+        oracle = self.dir(cell.source.needs) / self.META if cell.source.needs else None
         if oracle is not None and oracle.exists() and "oracle_policy_sha256" in meta and \
                 read_json(oracle, "retrain that cell with --force").get("policy_sha256") != meta["oracle_policy_sha256"]:
             raise DmapError(f"{d} was distilled from an Oracle that has since been retrained ({oracle.parent}): "
@@ -2184,7 +2185,7 @@ class Artifacts:
     def problem(self, cell):
         """Why the trained weights `cell` evaluates cannot be used (corrupt, another cell's, a stale
         RMA cell); None when they are intact or not trained (no meta.json, which marks them done)."""
-        if not (self.dir(cell.source) / Artifacts.META).exists():
+        if not (self.dir(cell.source) / self.META).exists():
             return None
         try:
             self.intact(cell)
@@ -2220,8 +2221,10 @@ class Artifacts:
         found = {}
         for seed in seeds:
             c = point.seed(seed)
-            if self.eval_path(c, test_sigma, n_bodies, testset).exists() and (meta := self.meta(c, profile)) and \
-                    (values := self.evaluated(c, test_sigma, n_bodies, testset, meta["policy_sha256"], field)) is not None:
+            if not self.eval_path(c, test_sigma, n_bodies, testset).exists() or (meta := self.meta(c, profile)) is None:
+                continue
+            values = self.evaluated(c, test_sigma, n_bodies, testset, meta["policy_sha256"], field)
+            if values is not None:
                 found[seed] = values
         return found
 
@@ -2522,7 +2525,7 @@ class Reporter:
 
 
 def _replay_line(replay, cfg, device, threads):
-    raw = sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated", "morphology")) * 4 + 4
+    raw = 4 + 4 * sum(replay.data[k][0, 0].numel() for k in ("pair", "next_state", "reward", "terminated", "morphology"))
     n = replay.cap * cfg.num_envs
     return (f"replay: {n} transitions, {replay.nbytes() / 2**20:.1f} MiB ({replay.nbytes() / n / raw:.2f}x the raw "
             f"transition size), {'prioritised' if replay.tree is not None else 'uniform'}; device {device}, "
