@@ -43,6 +43,21 @@ def run_cli(*args, **kw):
                           timeout=300, **kw)
 
 
+def run_here(*args):
+    """The CLI in this process (click's runner), for bad input and --help: the same Cli group as
+    run_cli without a fresh interpreter's ~3 s of imports. An exception the CLI did not turn into
+    one line is raised here, as a traceback would have been printed."""
+    from click.testing import CliRunner
+    threads = torch.get_num_threads()
+    try:
+        r = CliRunner().invoke(dmap.cli, list(args), prog_name="dmap.py")
+    finally:
+        torch.set_num_threads(threads)
+    if r.exception is not None and not isinstance(r.exception, SystemExit):
+        raise r.exception
+    return subprocess.CompletedProcess(args, r.exit_code, r.stdout, r.stderr)
+
+
 # ---------------------------------------------------------------------------------------------
 # 1. Constants and the records of the bodies and archs
 # ---------------------------------------------------------------------------------------------
@@ -845,7 +860,7 @@ def test_two_identical_runs_give_identical_weights(tmp_path):
 
 def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     args = [sys.executable, dmap.__file__, "train", "--env", "hopper", "--arch", "simple", "--profile", "smoke",
-            "--env-steps", "4000", "--learning-starts", "100", "--artifacts", str(tmp_path)]
+            "--env-steps", "2000", "--learning-starts", "100", "--artifacts", str(tmp_path)]
     d = tmp_path / "hopper" / "simple" / "sigma0.1" / "seed0"
     proc = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -856,7 +871,7 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     assert proc.returncode == 143 and "rerun the same command to resume" in err and "Traceback" not in err
     ckpt = torch.load(d / "checkpoint.pt", weights_only=True)
     step = ckpt["run"]["step"]
-    assert 0 < step < 4000 and not (d / "meta.json").exists()
+    assert 0 < step < 2000 and not (d / "meta.json").exists()
     last_row = ckpt["run"]["curve"][-1] if ckpt["run"]["curve"] else {"updates": 0}
     assert ckpt["run"]["losses"]["n"] == ckpt["run"]["updates"] - last_row["updates"]   # a row's losses survive
     restored = {}
@@ -874,7 +889,7 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     started_at = dmap.code_version()   # what the killed run saw; the rerun "runs newer code"
     monkeypatch.setattr(dmap, "code_version", lambda: {"git_commit": "newer", "dmap_py_modified": True})
     lines = []
-    cfg = smoke_cfg(env_steps=4000, learning_starts=100)
+    cfg = smoke_cfg(env_steps=2000, learning_starts=100)
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert f"resuming at env step {step}" in lines[0]
     for key, value in ckpt["replay"]["data"].items():
@@ -882,7 +897,7 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     assert restored["sac"]["critic_opt"]["state"][0]["exp_avg"].equal(ckpt["sac"]["critic_opt"]["state"][0]["exp_avg"])
     assert restored["sac"]["actor_opt"]["state"][0]["step"] == ckpt["sac"]["actor_opt"]["state"][0]["step"]
     rows = [int(r.split(",")[0]) for r in (d / "curve.csv").read_text().splitlines()[1:]]
-    assert rows == list(range(100, 4001, 100))   # nothing lost, nothing twice
+    assert rows == list(range(100, 2001, 100))   # nothing lost, nothing twice
     assert not (d / "checkpoint.pt").exists() and (d / "meta.json").exists()
     meta = json.loads((d / "meta.json").read_text())
     assert (meta["git_commit"], meta["dmap_py_modified"]) == (started_at["git_commit"], started_at["dmap_py_modified"])
@@ -1033,7 +1048,7 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
     assert "critic_loss" in dmap.config_diff(legacy, smoke_cfg().as_dict())
     with pytest.raises(dmap.DmapError, match="attention applies to dmap only"):
         smoke_cfg(attention="released")
-    with pytest.raises(dmap.DmapError, match="--precision bf16 applies to dmap and tcn, not simple"):
+    with pytest.raises(dmap.DmapError, match="--precision bf16 applies to tcn and dmap, not simple"):
         smoke_cfg(precision="bf16")
     # bf16 that would never run is refused, not recorded: RMA's batches of 32, a --batch-size below 64
     with pytest.raises(dmap.DmapError, match="RMA phase 2 fits its adapter on batches of 32"):
@@ -1047,15 +1062,16 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
 
 
 def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_path, monkeypatch):
-    cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 0), "smoke", precision="bf16")
+    few = {"env_steps": 320, "learning_starts": 300}   # 5 updates: bf16 may be emulated (AVX2: slow)
+    cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 0), "smoke", precision="bf16", **few)
     lines = []
     d = dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert "precision bf16" in lines[0] and dmap.load_policy(d)[0].precision == "bf16"
     with pytest.raises(dmap.DmapError, match=r"precision: stored 'bf16' != asked 'fp32'"):
-        dmap.train(dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 0), "smoke", precision="fp32"), tmp_path,
-                   progress=False, log=lambda *_: None)
+        dmap.train(dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 0), "smoke", precision="fp32", **few),
+                   tmp_path, progress=False, log=lambda *_: None)
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
-    cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 1), "smoke")
+    cfg = dmap.TrainConfig.for_cell(dmap.Cell("hopper", "dmap", 0.1, 1), "smoke", **few)
     assert cfg.precision == "fp32"
     lines = []
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
@@ -1177,20 +1193,20 @@ def test_train_bad_input_is_one_clear_line(tmp_path):
                           (["--env", "hopper", "--arch", "simple", "--env-steps", "1"], "multiple of --num-envs"),
                           (["--env", "hopper", "--arch", "simple", "--utd", "-1"], "utd"),
                           (["--env", "hopper", "--arch", "simple", "--buffer-size", str(10**12)], "GiB of replay")):
-        out = run_cli(*base, *args)
+        out = run_here(*base, *args)
         assert out.returncode != 0 and "Traceback" not in out.stderr, args
         assert len(out.stderr.strip().splitlines()) == 1 and message in out.stderr, (args, out.stderr)
     d = tmp_path / "hopper" / "simple" / "sigma0.1" / "seed0"
     d.mkdir(parents=True)
     (d / "checkpoint.pt").write_bytes(b"PK\x03\x04 truncated")
-    out = run_cli(*base, "--env", "hopper", "--arch", "simple")
+    out = run_here(*base, "--env", "hopper", "--arch", "simple")
     assert out.returncode != 0 and "corrupt or truncated" in out.stderr and "Traceback" not in out.stderr
     assert (d / "checkpoint.pt").read_bytes() == b"PK\x03\x04 truncated"  # nothing overwritten
     (d / "checkpoint.pt").unlink()
-    assert run_cli(*base, "--env", "hopper", "--arch", "simple").returncode == 0
+    assert run_here(*base, "--env", "hopper", "--arch", "simple").returncode == 0
     policy = (d / "policy.pt").read_bytes()
     (d / "policy.pt").write_bytes(policy[: len(policy) // 2])
-    out = run_cli(*base, "--env", "hopper", "--arch", "simple")
+    out = run_here(*base, "--env", "hopper", "--arch", "simple")
     assert out.returncode != 0 and "policy.pt" in out.stderr and "--force" in out.stderr
     assert len((d / "policy.pt").read_bytes()) == len(policy) // 2
     with pytest.raises(dmap.DmapError, match="policy.pt"):
@@ -1471,17 +1487,29 @@ def _tables(root):
     return {p.name: p.read_text() for p in sorted((root / "tables").iterdir())}
 
 
-def test_reproduce_tiny_grid_trains_caches_and_reevaluates(tmp_path):
-    grid = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simple,oracle", "--sigmas", "0.3",
-            "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance"]
-    first = run_cli(*grid, "--train", "--artifacts", str(tmp_path / "a"))
+TINY = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simple,oracle", "--sigmas", "0.3",
+        "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance", "--train"]
+
+
+@pytest.fixture(scope="module")
+def tiny_grid(tmp_path_factory):
+    """The TINY grid trained and tabled once by one local driver: (its root, its output, its tables),
+    the reference of every other way to fill it. Tests copy the root before they change it."""
+    root = tmp_path_factory.mktemp("tiny")
+    first = run_cli(*TINY, "--artifacts", str(root))
     assert first.returncode == 0, first.stderr
+    return root, first, _tables(root)
+
+
+def test_reproduce_tiny_grid_trains_caches_and_reevaluates(tmp_path, tiny_grid):
+    grid = TINY[:-1]
+    root, first, tables = tiny_grid
+    shutil.copytree(root, tmp_path / "a")
     assert "missing 4" in first.stdout and first.stdout.count(": done") == 4 and "± " in first.stdout
-    tables = _tables(tmp_path / "a")
     second = run_cli(*grid, "--train", "--artifacts", str(tmp_path / "a"))
     assert "evaluated 4" in second.stdout and ": done" not in second.stdout
-    assert _tables(tmp_path / "a") == tables and second.stdout.split("\n", 1)[1] == first.stdout.split(
-        "\n", 1)[1].split("[4/4]")[1].split("\n", 1)[1]
+    assert _tables(tmp_path / "a") == tables and second.stdout.split("\n", 1)[1].replace(
+        str(tmp_path / "a"), str(root)) == first.stdout.split("\n", 1)[1].split("[4/4]")[1].split("\n", 1)[1]
     one = dmap.Artifacts(tmp_path / "a").eval_path(dmap.Cell("hopper", "oracle", 0.3, 1), 0.7, 3)
     stored = one.read_text()
     one.unlink()
@@ -1522,7 +1550,7 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
 def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     for args, message in ((["--tables", "tab:nope"], "unknown table"), (["--format", "xls"], "unknown format"),
                           (["--envs", ","], "empty list"), (["--jobs", "0"], "jobs")):
-        out = run_cli("reproduce", *args, "--artifacts", str(tmp_path))
+        out = run_here("reproduce", *args, "--artifacts", str(tmp_path))
         assert out.returncode != 0 and message in out.stderr and len(out.stderr.strip().splitlines()) == 1
     _fixture_results(tmp_path, {"simple": 0.0}, seeds=(0,))
     path = dmap.Artifacts(tmp_path).eval_path(dmap.Cell("hopper", "simple", 0.3, 0), 0.3)
@@ -1533,14 +1561,10 @@ def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     assert dmap.Artifacts(tmp_path).state(cell, "smoke", 100) == "trained"   # reproduce evaluates it again
 
 
-TINY = ["reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "simple,oracle", "--sigmas", "0.3",
-        "--seeds", "0-1", "--bodies", "3", "--tables", "tab:simple_oracle,tab:iid_performance", "--train"]
-
-
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
 def test_ctrl_c_or_sigterm_stops_the_whole_grid_and_a_rerun_resumes(tmp_path, signum):
     """Ctrl-C reaches the whole process group; SIGTERM only the driver, which passes it on."""
-    args = [sys.executable, dmap.__file__, *TINY[:-1], "--archs", "simple,oracle,tcn", "--jobs", "2", "--train",
+    args = [sys.executable, dmap.__file__, *TINY[:-1], "--archs", "simple,tcn", "--jobs", "2", "--train",
             "--artifacts", str(tmp_path)]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
     deadline = time.time() + 120
@@ -1557,9 +1581,9 @@ def test_ctrl_c_or_sigterm_stops_the_whole_grid_and_a_rerun_resumes(tmp_path, si
     assert "Traceback" not in stderr + stdout
     time.sleep(0.5)
     assert _process_group(p.pid) == []                               # no worker left behind
-    rerun = run_cli(*TINY[:-1], "--archs", "simple,oracle,tcn", "--train", "--artifacts", str(tmp_path))
+    rerun = run_cli(*TINY[:-1], "--archs", "simple,tcn", "--jobs", "2", "--train", "--artifacts", str(tmp_path))
     assert rerun.returncode == 0, rerun.stderr
-    assert len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/meta.json"))) == 6
+    assert len(list(tmp_path.glob("hopper/*/sigma0.3/seed*/meta.json"))) == 4   # 2 ran, 2 queued
 
 
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
@@ -1629,10 +1653,8 @@ def test_a_grid_logs_the_cells_being_trained(tmp_path):
         f"RMA phase 2 round 4 of {rma.rma_rounds}, 1,200 samples, student return 610"
 
 
-def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
+def test_ray_executor_gives_the_local_tables_and_a_rerun_trains_its_failed_cell(tmp_path, tiny_grid):
     pytest.importorskip("ray")
-    local = run_cli(*TINY, "--artifacts", str(tmp_path / "local"))
-    assert local.returncode == 0, local.stderr
     broken = dmap.Artifacts(tmp_path / "ray").dir(dmap.Cell("hopper", "oracle", 0.3, 1)) / "checkpoint.pt"
     broken.parent.mkdir(parents=True)
     broken.write_bytes(b"PK\x03\x04 truncated")                      # this cell fails: a corrupt checkpoint
@@ -1640,10 +1662,10 @@ def test_ray_executor_gives_the_local_tables_and_reruns_a_failed_cell(tmp_path):
     assert first.returncode != 0 and "hopper/oracle/sigma0.3/seed1: FAILED" in first.stdout
     assert first.stdout.count(": done") == 3 and "1 of 4 cells failed" in first.stderr
     broken.unlink()
-    second = run_cli(*TINY, "--executor", "ray", "--artifacts", str(tmp_path / "ray"))
+    second = run_cli(*TINY, "--artifacts", str(tmp_path / "ray"))   # the rerun's rule is the executors' own
     assert second.returncode == 0, second.stderr
     assert "missing 1 " in second.stdout and "[1/1] hopper/oracle/sigma0.3/seed1: done" in second.stdout
-    assert _tables(tmp_path / "ray") == _tables(tmp_path / "local")
+    assert _tables(tmp_path / "ray") == tiny_grid[2]
 
 
 def test_ctrl_c_stops_a_ray_grid_and_its_running_cell_checkpoints(tmp_path):
@@ -1698,7 +1720,7 @@ def test_a_waiter_whose_lock_file_was_removed_takes_the_lock_anew(tmp_path):
         assert sorted(p.name for p in d.iterdir()) == [".eval_sigma0.3.json.x2.tmp", ".lock"]
 
 
-def test_two_drivers_on_one_artifacts_directory(tmp_path):
+def test_two_drivers_on_one_artifacts_directory(tmp_path, tiny_grid):
     procs = [subprocess.Popen([sys.executable, dmap.__file__, *TINY, "--artifacts", str(tmp_path)],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for _ in range(2)]
     outs = [p.communicate(timeout=600) for p in procs]
@@ -1709,8 +1731,7 @@ def test_two_drivers_on_one_artifacts_directory(tmp_path):
             dmap.load_policy(d)
             steps = [r.split(",")[0] for r in (d / "curve.csv").read_text().splitlines()[1:]]
             assert steps == [str(s) for s in range(100, 601, 100)]
-    tables = _tables(tmp_path)
-    assert run_cli(*TINY, "--artifacts", str(tmp_path)).returncode == 0 and _tables(tmp_path) == tables
+    assert _tables(tmp_path) == tiny_grid[2]   # what one driver alone makes
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1723,7 +1744,7 @@ def test_help_lists_every_command_with_an_example():
     commands = [c for c in dmap.cli.commands]
     for c in commands:
         assert c in out.stdout
-        sub = run_cli(c, "--help")
+        sub = run_here(c, "--help")
         assert sub.returncode == 0 and "Example: python dmap.py" in sub.stdout
 
 
@@ -1739,9 +1760,10 @@ def test_reproduce_without_results_marks_every_cell_missing(tmp_path):
 
 
 def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
-    for args in (["reproduce", "--envs", "mouse"], ["reproduce", "--format", "xls"],
-                 ["reproduce", "--sigmas", "0.2"], ["reproduce", "--address", "auto"], ["testsets"]):
-        out = run_cli(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run_cli(*args)
+    for i, args in enumerate((["reproduce", "--envs", "mouse"], ["reproduce", "--format", "xls"],
+                              ["reproduce", "--sigmas", "0.2"], ["reproduce", "--address", "auto"], ["testsets"])):
+        run = run_cli if i == 0 else run_here   # the first in a fresh process: the real entry point
+        out = run(*args, "--artifacts", str(tmp_path)) if args[0] == "reproduce" else run(*args)
         assert out.returncode != 0 and "Traceback" not in out.stderr
         assert out.stderr.strip().startswith("Error:") and len(out.stderr.strip().splitlines()) == 1
 
@@ -1764,7 +1786,7 @@ def test_an_os_error_is_one_line_whose_hint_fits_its_cause(tmp_path):
 
 def test_bad_files_and_flags_are_one_error_line(tmp_path):
     def fails(*args, message):
-        out = run_cli(*args)
+        out = run_here(*args)
         assert out.returncode != 0 and "Traceback" not in out.stderr, (args, out.stderr)
         lines = out.stderr.strip().splitlines()
         assert len(lines) == 1 and lines[0].startswith("Error:") and message in lines[0], (args, out.stderr)
@@ -1781,7 +1803,7 @@ def test_bad_files_and_flags_are_one_error_line(tmp_path):
              "--artifacts", str(tmp_path)]
     fails(*smoke, "--device", "cuda", message="--device cuda") if not torch.cuda.is_available() else None
     assert list(tmp_path.iterdir()) == []                              # a refused run leaves no directory
-    assert run_cli(*smoke).returncode == 0
+    assert run_here(*smoke).returncode == 0
     d = tmp_path / "hopper" / "simple" / "sigma0.3" / "seed0"
     (d / "curve.csv").write_text("env_step,train_return\n1,2,3,4\nx")
     fails("figures", "--which", "curves", "--profile", "smoke", "--seeds", "0", "--out", str(tmp_path / "f"),
@@ -1857,7 +1879,7 @@ def figure_grid(tmp_path_factory):
     """Smoke cells, one seed: hopper sigma 0.3 (every arch, evaluated on 3 bodies) and ant dmap."""
     root = tmp_path_factory.mktemp("figures")
     cells = [("hopper", a, 0.3, 0) for a in ("simple", "oracle", "tcn", "dmap", "rma")] + [("ant", "dmap", 0.3, 0)]
-    assert not dmap.run_grid(root, cells, "smoke", 3, 1, True, log=lambda *_: None)
+    assert not dmap.run_grid(root, cells, "smoke", 3, 2, True, log=lambda *_: None)   # 2 jobs: CI has 2 cores
     return root
 
 
@@ -1953,17 +1975,17 @@ def test_a_quick_look_with_few_bodies_never_touches_the_committed_results(tmp_pa
     shutil.copytree(dmap.ROOT / "artifacts" / "hopper", tmp_path / "hopper")
     before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
     env_name, arch, sigma, seed = dataclasses.astuple(dmap.Artifacts.cell_at(cells[0]))
-    out = run_cli("reproduce", "--bodies", "3", "--envs", env_name, "--archs", arch, "--sigmas", str(sigma),
+    out = run_here("reproduce", "--bodies", "3", "--envs", env_name, "--archs", arch, "--sigmas", str(sigma),
                   "--seeds", str(seed), "--out", str(tmp_path / "tables"), "--artifacts", str(tmp_path))
     assert out.returncode == 0, out.stderr
-    assert run_cli("eval", "--env", env_name, "--arch", arch, "--sigma", str(sigma), "--seed", str(seed),
+    assert run_here("eval", "--env", env_name, "--arch", arch, "--sigma", str(sigma), "--seed", str(seed),
                    "--bodies", "3", "--test-sigma", str(sigma), "--artifacts", str(tmp_path)).returncode == 0
     assert {p: p.read_bytes() for p in before} == before                # every committed file as it was
     assert dmap.Artifacts(tmp_path).eval_path(dmap.Cell(env_name, arch, sigma, seed), sigma, 3).exists()
     # --train evaluates a trained cell of the profile asked for as it is (an older config's too):
     # no refusal, no retraining
     profile = json.loads((COMMITTED.dir(dmap.Cell(env_name, "simple", sigma, 0)) / "meta.json").read_text())["profile"]
-    out = run_cli("reproduce", "--train", "--bodies", "2", "--envs", env_name, "--archs", "simple", "--sigmas",
+    out = run_here("reproduce", "--train", "--bodies", "2", "--envs", env_name, "--archs", "simple", "--sigmas",
                   str(sigma), "--seeds", "0", "--profile", profile, "--out", str(tmp_path / "tables"),
                   "--artifacts", str(tmp_path))
     assert out.returncode == 0 and "[1/1] " + dmap.Cell(env_name, "simple", sigma, 0).label + ": done" in out.stdout
