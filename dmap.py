@@ -1583,6 +1583,9 @@ def init_process(env_worker_start="fork"):
     """Tune malloc for the update's temporaries (keep_freed_memory) and say how env workers
     start: fork is instant; a Ray task (a threaded process) needs "forkserver"."""
     PROCESS.update(malloc_tuned=keep_freed_memory(), env_worker_start=env_worker_start)
+    if env_worker_start == "forkserver":   # the server imports this file once; each env worker forks from it
+        import multiprocessing
+        multiprocessing.get_context("forkserver").set_forkserver_preload([__name__])
     return PROCESS
 
 

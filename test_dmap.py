@@ -1653,20 +1653,24 @@ def test_a_grid_logs_the_cells_being_trained(tmp_path):
         f"RMA phase 2 round 4 of {rma.rma_rounds}, 1,200 samples, student return 610"
 
 
-def test_ray_executor_gives_the_local_tables_and_a_rerun_trains_its_failed_cell(tmp_path, tiny_grid):
+def test_ray_executor_gives_the_local_cells_and_a_rerun_trains_its_failed_one(tmp_path, tiny_grid):
     pytest.importorskip("ray")
-    broken = dmap.Artifacts(tmp_path / "ray").dir(dmap.Cell("hopper", "oracle", 0.3, 1)) / "checkpoint.pt"
+    seed0 = [*TINY[:TINY.index("--seeds")], "--seeds", "0", *TINY[TINY.index("--seeds") + 2:]]   # 2 of its 4 cells
+    broken = dmap.Artifacts(tmp_path).dir(dmap.Cell("hopper", "oracle", 0.3, 0)) / "checkpoint.pt"
     broken.parent.mkdir(parents=True)
     broken.write_bytes(b"PK\x03\x04 truncated")                      # this cell fails: a corrupt checkpoint
-    first = run_cli(*TINY, "--executor", "ray", "--address", "local", "--artifacts", str(tmp_path / "ray"))
-    assert first.returncode != 0 and "hopper/oracle/sigma0.3/seed1: FAILED" in first.stdout
-    assert first.stdout.count(": done") == 3 and "1 of 4 cells failed" in first.stderr
+    first = run_cli(*seed0, "--executor", "ray", "--address", "local", "--artifacts", str(tmp_path))
+    assert first.returncode != 0 and "hopper/oracle/sigma0.3/seed0: FAILED" in first.stdout
+    assert first.stdout.count(": done") == 1 and "1 of 2 cells failed" in first.stderr
     broken.unlink()
-    second = run_cli(*TINY, "--artifacts", str(tmp_path / "ray"))   # the rerun's rule is the executors' own
+    second = run_cli(*seed0, "--artifacts", str(tmp_path))   # the rerun's rule is the executors' own
     assert second.returncode == 0, second.stderr
-    assert "missing 1 " in second.stdout and "[1/1] hopper/oracle/sigma0.3/seed1: done" in second.stdout
-    assert _tables(tmp_path / "ray") == tiny_grid[2]
-
+    assert "missing 1 " in second.stdout and "[1/1] hopper/oracle/sigma0.3/seed0: done" in second.stdout
+    for arch in ("simple", "oracle"):   # the same weights and per-body results as the local driver's
+        cell = dmap.Cell("hopper", arch, 0.3, 0)
+        ours, local = dmap.Artifacts(tmp_path), dmap.Artifacts(tiny_grid[0])
+        assert ours.intact(cell)[0]["policy_sha256"] == local.intact(cell)[0]["policy_sha256"]
+        assert ours.results(cell.point, [0], 0.7, 3)[0].tolist() == local.results(cell.point, [0], 0.7, 3)[0].tolist()
 
 def test_ctrl_c_stops_a_ray_grid_and_its_running_cell_checkpoints(tmp_path):
     """ray.cancel reaches a running cell as a SIGINT would: it checkpoints; queued cells never start.
