@@ -110,8 +110,10 @@ class ArchSpec:
     column: int                 # its column in the paper's tables, left to right
     encoder: bool = False       # reads H(t) through a TemporalConv: `precision` and `conv` apply
     # bf16 by default where `bench --what update` measured a gain (interleaved, quiet machine:
-    # dmap 1.84x hopper, 2.02x ant; tcn 1.25x, 1.21x)
+    # dmap 1.84x hopper, 2.02x ant; tcn 1.25x, 1.21x); bf16_speedup: what the cost model divides
+    # its update time by there
     bf16: bool = False
+    bf16_speedup: float = 1.0
     banded: bool = False        # fp32 conv as banded GEMMs by default where bf16 is not native (default_conv)
     attention: bool = False     # has DMAP's K, whose computation is an option (ATTENTIONS)
     weights_of: str = None      # never trained: evaluated with this arch's weights (ablate: encoding zeroed)
@@ -133,10 +135,10 @@ class ArchSpec:
 ARCH = {
     "simple": ArchSpec("Simple", "#7f7f7f", 5, update_s=(0.009, 0.011)),
     "oracle": ArchSpec("Oracle", "#1f77b4", 4, update_s=(0.010, 0.012)),
-    "tcn": ArchSpec("TCN", "#ff7f0e", 3, encoder=True, bf16=True, update_s=(0.012, 0.016)),
+    "tcn": ArchSpec("TCN", "#ff7f0e", 3, encoder=True, bf16=True, bf16_speedup=1.2, update_s=(0.012, 0.016)),
     "rma": ArchSpec("RMA", "#9467bd", 0, encoder=True, needs="oracle", phase2=True),
-    "dmap": ArchSpec("DMAP", "#2ca02c", 1, encoder=True, bf16=True, banded=True, attention=True,
-                     update_s=(0.040, 0.080)),
+    "dmap": ArchSpec("DMAP", "#2ca02c", 1, encoder=True, bf16=True, bf16_speedup=1.8, banded=True,
+                     attention=True, update_s=(0.040, 0.080)),
     "dmap-ne": ArchSpec("DMAP-ne", "#98df8a", 2, weights_of="dmap", ablate=True),
 }
 ARCHS = tuple(ARCH)
@@ -2949,11 +2951,9 @@ def _reevaluate(args):
 # =============================================================================================
 
 
-# The cost model of a cell (estimates only): seconds per gradient update from its ArchSpec,
-# per env step from `bench --what train` on this project's 2-core machine. A bf16 encoder divides
-# the update times (bench --what update, 1 thread: dmap 1.84x hopper,
-# 2.02x ant; tcn 1.2x); RMA's SAC phase is the fp32 Oracle's.
-EST_BF16_SPEEDUP = {"dmap": 1.8, "tcn": 1.2}
+# The cost model of a cell (estimates only): seconds per gradient update from its ArchSpec
+# (update_s, divided by bf16_speedup where bf16 is the default), per env step from `bench --what
+# train` on this project's 2-core machine.
 # Fitted to the medium Hopper cells, trained two side by side on the 2 cores (each trainer with
 # its 2 env workers): an env step (+ acting, replay) took 1.0-1.6 ms before learning started, and
 # the updates 1.6x (DMAP) to 2.0x (Simple) the bench's quiet-core times over the whole run.
@@ -2993,7 +2993,7 @@ def _train_cpu_s(cell, profile, measured=None):
         return rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
     update_s = _update_s(cell.arch, env_name)
     if default_precision(cell.arch) == "bf16":
-        update_s /= EST_BF16_SPEEDUP.get(cell.arch, 1.0)
+        update_s /= ARCH[cell.arch].bf16_speedup
     return budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s * EST_SHARED_CORES)
 
 
