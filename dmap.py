@@ -280,6 +280,9 @@ class EnvSpec:
     action_names: tuple      # = the joints, in the action vector's order
     replay_size: int = 300_000
     prioritized: bool = True  # PER, as the paper has it for all but the Ant
+    # {profile: env steps} where this body needs more than the profile's to leave the standing
+    # phase, at the profile's UTD (chosen from training curves: the README's "How the budget was chosen")
+    env_steps: dict = dataclasses.field(default_factory=dict)
 
     @property
     def names(self):
@@ -332,7 +335,10 @@ ENV = {
             ("foot_thickness", "thickness", ("foot_geom", "foot_left_geom")),
             ("leg_length", "length", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
             ("foot_length", "length", ("foot_geom", "foot_left_geom")),
-        ), _state_names(_WALKER_JOINTS, ("foot_contact", "foot_left_contact")), _WALKER_JOINTS),
+        ), _state_names(_WALKER_JOINTS, ("foot_contact", "foot_left_contact")), _WALKER_JOINTS,
+        # Simple at 1 M stands (training speed ~0 from 200 k on); 2 M: the most a DMAP cell fits in
+        # 6 h of one core with native bf16
+        env_steps={"medium": 2_000_000}),
     "hopper": EnvSpec(
         "Hopper", 3, "HopperBulletEnv-v0", "dmap/HopperMorph-v0", "hopper.xml", (
             ("torso_thickness", "thickness", ("torso_geom",)),
@@ -1740,6 +1746,13 @@ def check_trainable(arch):
     return arch
 
 
+def budget(profile, env_name):
+    """A profile's budget (PROFILES) for one body, with the body's own env steps where it needs
+    more to leave the standing phase (EnvSpec.env_steps)."""
+    steps = ENV[env_name].env_steps.get(profile)
+    return PROFILES[profile] | ({"env_steps": steps} if steps else {})
+
+
 def _option(help, type=None, choices=None):
     """A TrainConfig field that `train` exposes as --<name> (None: the profile's or the default)."""
     return dataclasses.field(default=None, metadata={"help": help, "type": type, "choices": choices})
@@ -1805,7 +1818,7 @@ class TrainConfig:
         check_choice("profile", profile, PROFILES)
         env, arch = ENV[cell.env], ARCH[cell.arch]
         values = {"buffer_size": env.replay_size, "prioritized": env.prioritized, **SAC_HPARAMS,
-                  **PROFILES[profile], **(RMA_HPARAMS | RMA_PROFILES[profile] if arch.phase2 else {}),
+                  **budget(profile, cell.env), **(RMA_HPARAMS | RMA_PROFILES[profile] if arch.phase2 else {}),
                   **({"attention": DEFAULT_ATTENTION} if arch.attention else {}),
                   **({"conv": default_conv(cell.arch, device)} if arch.encoder else {}),
                   "precision": default_precision(cell.arch, device)}
@@ -2105,18 +2118,23 @@ class Artifacts:
             raise DmapError(f"{d} is not a cell directory (<env>/<arch>/sigma<σ>/seed<k>)") from None
 
     def status(self, cfg):
-        """'done', 'resume' or 'new' for training cfg's cell; a stored config that differs is refused."""
+        """'done', 'resume' or 'new' for training cfg's cell; a stored config that differs is refused,
+        but for a run in progress given a new budget (env steps only end the loop: stopping at the
+        old one and going on is the run the new budget makes, so nothing is trained twice)."""
         d = self.dir(cfg.cell)
         for name, stored in ((self.CONFIG, d / self.CONFIG), (self.CHECKPOINT, d / self.CHECKPOINT)):
             if not stored.exists():
                 continue
-            old = read_json(stored, "retrain the cell with --force") if name == self.CONFIG \
-                else _torch_load(stored)["config"]
-            wanted = cfg.as_dict()
+            saved = {"config": read_json(stored, "retrain the cell with --force")} if name == self.CONFIG \
+                else _torch_load(stored)
+            old, wanted = saved["config"], cfg.as_dict()
             diff = config_diff(old, wanted)
+            if diff == ["env_steps"] and name == self.CHECKPOINT and saved["run"]["step"] <= cfg.env_steps:
+                return "resume"
             if diff:
                 shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
-                raise DmapError(f"{d} holds a cell with another config ({shown}): pass --force to retrain it")
+                why = " (a finished run cannot take a new budget: its replay is gone)" if diff == ["env_steps"] else ""
+                raise DmapError(f"{d} holds a cell with another config ({shown}){why}: pass --force to retrain it")
             if name == self.CONFIG and (d / self.META).exists():
                 self.intact(cfg.cell)
                 return "done"
@@ -2378,14 +2396,18 @@ class Resumable:
     def __init__(self, d, cfg, status, parts, log, resumed=lambda s: f"at env step {s.step} ({s.updates} updates)"):
         self.d, self.cfg, self.parts = d, cfg, parts
         self.path, self.state = d / Artifacts.CHECKPOINT, RunState()
+        budget_from = None
         if status == "resume":
             saved = _torch_load(self.path)
             for name, part in parts.items():
                 part.load_state_dict(saved[name])
             self.state = RunState.from_dict(saved["run"])
-            log(f"{d}: resuming {resumed(self.state)}")
+            budget_from = saved["config"].get("env_steps") if saved["config"].get("env_steps") != cfg.env_steps else None
+            log(f"{d}: resuming {resumed(self.state)}" + (f", its budget changed from {budget_from:,} to "
+                                                          f"{cfg.env_steps:,} env steps" if budget_from else ""))
         # the code that runs from here: meta.json names the commit the run started at, and resumes
-        self.state.code.append({"env_step": self.state.step, **code_version()})
+        self.state.code.append({"env_step": self.state.step, **code_version(),
+                                **({"env_steps_before": budget_from} if budget_from else {})})
         self._clock = time.perf_counter()
 
     def __enter__(self):
@@ -2965,12 +2987,12 @@ EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 def measured_train_s(root, profile):
     """{(env, arch): the median wall time (s) of the cells of `profile` trained under root}, from
     their meta.json: what a cell took, one thread each, two trainers on a 2-core machine."""
-    times = {}
+    times, artifacts = {}, Artifacts(root)
     for path in Path(root).glob(f"*/*/sigma*/seed*/{Artifacts.META}"):
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
-            meta = json.loads(path.read_text())
-            if meta["profile"] == profile and meta["wall_s"] > 0:
-                cell = Artifacts.cell_at(path.parent)
+            cell = Artifacts.cell_at(path.parent)
+            meta = artifacts.meta(cell, profile)   # a pilot of another budget does not count
+            if meta is not None and meta["wall_s"] > 0:
                 times.setdefault((cell.env, cell.arch), []).append(float(meta["wall_s"]))
     return {key: float(np.median(v)) for key, v in times.items()}
 
@@ -2987,14 +3009,14 @@ def _train_cpu_s(cell, profile, measured=None):
     measured time of such cells where there is one (measured_train_s), else the cost model."""
     if measured and (cell.env, cell.arch) in measured:
         return measured[cell.env, cell.arch]
-    budget, env_name = PROFILES[profile], cell.env
     if ARCH[cell.arch].phase2:
         rma = RMA_PROFILES[profile]
         return rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
-    update_s = _update_s(cell.arch, env_name)
+    update_s = _update_s(cell.arch, cell.env)
     if default_precision(cell.arch) == "bf16":
         update_s /= ARCH[cell.arch].bf16_speedup
-    return budget["env_steps"] * (EST_STEP_S + budget["utd"] * update_s * EST_SHARED_CORES)
+    b = budget(profile, cell.env)
+    return b["env_steps"] * (EST_STEP_S + b["utd"] * update_s * EST_SHARED_CORES)
 
 
 def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False, measured=None):
@@ -3396,6 +3418,17 @@ def cell_text(c, fmt="md"):
     return text if c["paper"] is None else f"{text} (paper {pm(*c['paper'])})"
 
 
+def _budget_words(profile, envs):
+    """'1,000,000 env steps and 247,500 gradient updates per cell, UTD 0.25', with the bodies
+    whose budget differs (EnvSpec.env_steps) named after it."""
+    def words(b):
+        return f"{b['env_steps']:,} env steps and {round((b['env_steps'] - b['learning_starts']) * b['utd']):,}"
+    budgets = {e: budget(profile, e) for e in envs}
+    base = budgets[envs[0]] if len({str(b) for b in budgets.values()}) == 1 else PROFILES[profile]
+    own = [f"{ENV[e].label} {words(b)}" for e, b in budgets.items() if b != base]
+    return f"{words(base)} gradient updates per cell" + "".join(f"; {o}" for o in own) + f", UTD {base['utd']}"
+
+
 def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False,
                 testset="ours"):
     """A table as {"label", "caption", "header", "rows"}; a row is its label, then (_cell(), bold)
@@ -3404,10 +3437,7 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
     seeds = list(seeds)
     paper = paper_results() if compare_paper else {}
     bodies = paper_returns() if compare_paper and testset == "paper" else {}
-    budget = PROFILES[profile]
-    updates = round((budget["env_steps"] - budget["learning_starts"]) * budget["utd"])
-    caption_tail = (f" Profile `{profile}` ({budget['env_steps']:,} env steps and {updates:,} gradient updates per cell, "
-                    f"UTD {budget['utd']}), "
+    caption_tail = (f" Profile `{profile}` ({_budget_words(profile, envs)}), "
                     f"{len(seeds)} seed(s) x {n_bodies} test bodies per cell"
                     + (f"; bold: paired t-test p < {P_BOLD:g}. " if label in PAIR_TABLES else ". ")
                     + f"m/s: the median forward speed of the test bodies; {STANDING_MARK}: standing, a median "

@@ -1024,6 +1024,49 @@ def test_finished_cell_is_skipped_and_a_changed_config_refused(tmp_path):
     assert json.loads((d / "config.json").read_text())["utd"] == 0.5
 
 
+def test_a_body_s_own_budget_is_part_of_its_cells_config(tmp_path, monkeypatch):
+    medium = {e: dmap.TrainConfig.for_cell(dmap.Cell(e, "simple", 0.3, 0), "medium").env_steps for e in ENVS}
+    assert medium == {e: dmap.ENV[e].env_steps.get("medium", dmap.PROFILES["medium"]["env_steps"]) for e in ENVS}
+    assert medium["hopper"] == 1_000_000 and medium["walker"] > 1_000_000
+    cfg = smoke_cfg()
+    dmap.train(cfg, tmp_path, progress=False, log=lambda *_: None)
+    artifacts = dmap.Artifacts(tmp_path)
+    assert artifacts.trained(cfg.cell, "smoke") is not None
+    cost = dmap._train_cpu_s(cfg.cell, "smoke")
+    # the same cell once its body needs more steps at this profile: a pilot, no longer the profile's cell
+    monkeypatch.setitem(dmap.ENV, "hopper", dataclasses.replace(dmap.ENV["hopper"], env_steps={"smoke": 800}))
+    assert smoke_cfg().env_steps == 800 and artifacts.trained(cfg.cell, "smoke") is None
+    assert "; Hopper 800 env steps" in dmap._budget_words("smoke", ["walker", "hopper"])
+    assert dmap._train_cpu_s(cfg.cell, "smoke") == pytest.approx(cost * 800 / 600)
+    with pytest.raises(dmap.DmapError, match=r"env_steps: stored 600 != asked 800\) \(a finished run cannot take a new budget"):
+        dmap.train(smoke_cfg(), tmp_path, progress=False, log=lambda *_: None)
+
+
+def test_a_stopped_run_given_a_larger_budget_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
+    class Stopped(Exception):
+        pass
+
+    def stop_before_the_save(self, *args, **kw):   # a run stopped at its end, its last checkpoint kept
+        raise Stopped
+    real_finish = dmap.Resumable.finish
+    monkeypatch.setattr(dmap.Resumable, "finish", stop_before_the_save)
+    with pytest.raises(Stopped):
+        dmap.train(smoke_cfg(env_steps=400), tmp_path, progress=False, log=lambda *_: None)
+    d = dmap.Artifacts(tmp_path).dir(smoke_cfg().cell)
+    assert torch.load(d / "checkpoint.pt", weights_only=True)["run"]["step"] == 400
+    monkeypatch.setattr(dmap.Resumable, "finish", real_finish)
+    with pytest.raises(dmap.DmapError, match=r"env_steps: stored 400 != asked 200"):   # past the new budget
+        dmap.train(smoke_cfg(env_steps=200, learning_starts=100), tmp_path, progress=False, log=lambda *_: None)
+    lines = []
+    dmap.train(smoke_cfg(env_steps=800), tmp_path, progress=False, log=lines.append)
+    assert "resuming at env step 400" in lines[0] and "budget changed from 400 to 800 env steps" in lines[0]
+    rows = [int(r.split(",")[0]) for r in (d / "curve.csv").read_text().splitlines()[1:]]
+    assert rows == list(range(100, 801, 100))   # nothing lost, nothing twice
+    meta = json.loads((d / "meta.json").read_text())
+    assert meta["env_steps"] == 800 and meta["resumes"][0]["env_steps_before"] == 400
+    assert json.loads((d / "config.json").read_text())["env_steps"] == 800
+
+
 def test_force_clears_a_finished_cell_and_resumes_its_own_stopped_run(tmp_path):
     cfg, artifacts = smoke_cfg(), dmap.Artifacts(tmp_path)
     d = artifacts.dir(cfg.cell)
