@@ -2984,11 +2984,11 @@ EST_SHARED_CORES = 1.7
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
 
-def measured_train_s(root, profile):
-    """{(env, arch): the median wall time (s) of the cells of `profile` trained under root}, from
+def measured_train_s(artifacts, profile):
+    """{(env, arch): the median wall time (s) of the cells of `profile` trained under artifacts}, from
     their meta.json: what a cell took, one thread each, two trainers on a 2-core machine."""
-    times, artifacts = {}, Artifacts(root)
-    for path in Path(root).glob(f"*/*/sigma*/seed*/{Artifacts.META}"):
+    times = {}
+    for path in artifacts.root.glob(f"*/*/sigma*/seed*/{Artifacts.META}"):
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
             cell = Artifacts.cell_at(path.parent)
             meta = artifacts.meta(cell, profile)   # a pilot of another budget does not count
@@ -3028,23 +3028,24 @@ def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: F
     return len(cells) * eval_s + sum(_train_cpu_s(c, profile, measured) for c in to_train if not trained(c))
 
 
-def fill_cell(root, cell, profile, n_bodies, train_missing=True, testset="ours", log=lambda *_: None):
+def fill_cell(artifacts, cell, profile, n_bodies, train_missing=True, testset="ours", log=lambda *_: None):
     """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it on `testset`."""
-    source = cell.source
-    if train_missing and Artifacts(root).trained(cell, profile) is None:   # a trained cell is evaluated as it is
-        train(TrainConfig.for_cell(source, profile), root, device="cpu", threads=1, progress=False, log=log)
-    evaluate_cell(root, cell, n_bodies=n_bodies, log=log, testset=testset)
+    if train_missing and artifacts.trained(cell, profile) is None:   # a trained cell is evaluated as it is
+        train(TrainConfig.for_cell(cell.source, profile), artifacts.root, device="cpu", threads=1, progress=False,
+              log=log)
+    evaluate_cell(artifacts.root, cell, n_bodies=n_bodies, log=log, testset=testset)
 
 
 def _fill_cell_task(args):
-    """Pool worker: one cell; its error comes back as text, so the other cells go on. A signal
-    (training checkpoints first) comes back as Interrupted, which stops the grid."""
+    """Pool worker: one cell, args = (root, cell, profile, n_bodies, train_missing, testset); its
+    error comes back as text, so the other cells go on. A signal (training checkpoints first)
+    comes back as Interrupted, which stops the grid."""
     torch.set_num_threads(1)
     # outside the training loop (which installs its own handlers) a signal stops the cell at once;
     # a forked worker would otherwise keep the driver's handler and finish the cell
     try:
         with _stopped_by_signals(args[1].label):
-            fill_cell(*args)
+            fill_cell(Artifacts(args[0]), *args[1:])
         return None
     except Interrupted:
         raise
@@ -3126,7 +3127,8 @@ def _ray_map(tasks, cpus_per_cell, stop):
             for ref in ended:
                 with contextlib.suppress(Exception):
                     ray.get(ref)
-                if (Artifacts(refs[ref][0]).dir(refs[ref][1].source) / Artifacts.CHECKPOINT).exists():
+                root, cell = refs[ref][:2]
+                if (Artifacts(root).dir(cell.source) / Artifacts.CHECKPOINT).exists():
                     yield refs[ref], Interrupted("stopped", stop["signal"])
             return
         if not ready:
@@ -3168,7 +3170,7 @@ def training_progress(d, cfg):
 
 
 @contextlib.contextmanager
-def _heartbeat(root, cells, profile, log, every):
+def _heartbeat(artifacts, cells, profile, log, every):
     """Every `every` s, one line per cell whose curve grew since the last line: a grid's cells
     train for hours without a word otherwise. A thread in the driver that only reads files. It
     yields the lock it holds while it reads and prints, for the driver to hold while it forks: a
@@ -3176,7 +3178,7 @@ def _heartbeat(root, cells, profile, log, every):
     import threading
     done, busy = threading.Event(), threading.Lock()
     # what filling the cells trains: dmap-ne's DMAP cell, RMA's Oracle cell too, each once
-    trained, artifacts = list(dict.fromkeys(t for c in cells for t in c.trains)), Artifacts(root)
+    trained = list(dict.fromkeys(t for c in cells for t in c.trains))
 
     def beat_once(since):
         for c in trained:
@@ -3201,7 +3203,7 @@ def _heartbeat(root, cells, profile, log, every):
         thread.join()
 
 
-def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, executor="local",
+def run_grid(artifacts, cells, profile, n_bodies, jobs, train_missing, log=print, executor="local",
              cpus_per_cell=1, testset="ours"):
     """Fill the cells (train + eval, or eval only); {cell: error} of the ones that failed.
 
@@ -3214,9 +3216,10 @@ def run_grid(root, cells, profile, n_bodies, jobs, train_missing, log=print, exe
              for second in (False, True)]   # longest first: the last cells to finish are short
     failed, done, total, stopped = {}, 0, len(cells), []
     with _stop_signals() as stop, _progress(True, total, "cells") as bar, \
-            _heartbeat(root, cells, profile, log, PROGRESS_EVERY_S) as no_fork_while:
+            _heartbeat(artifacts, cells, profile, log, PROGRESS_EVERY_S) as no_fork_while:
         for wave in waves:
-            tasks = [(root, c, profile, n_bodies, train_missing, testset) for c in wave]
+            # a task crosses processes (and Ray nodes) as plain data: the root's path
+            tasks = [(artifacts.root, c, profile, n_bodies, train_missing, testset) for c in wave]
             outcomes = _ray_map(tasks, cpus_per_cell, stop) if executor == "ray" else \
                 _local_map(tasks, jobs, stop, no_fork_while)
             for task, error in outcomes:
@@ -3429,7 +3432,7 @@ def _budget_words(profile, envs):
     return f"{words(base)} gradient updates per cell" + "".join(f"; {o}" for o in own) + f", UTD {base['utd']}"
 
 
-def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False,
+def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False,
                 testset="ours"):
     """A table as {"label", "caption", "header", "rows"}; a row is its label, then (_cell(), bold)
     pairs; pair tables add "tests", their paired t-tests in words. On the paper's bodies
@@ -3448,7 +3451,7 @@ def build_table(label, root, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE
                        "a paired t-test over the bodies." if bodies else ".") if compare_paper else ""))
 
     def results(e, a, trained, tested, field="returns"):
-        return Artifacts(root).results(Point(e, a, trained), seeds, tested, n_bodies, profile, field, testset)
+        return artifacts.results(Point(e, a, trained), seeds, tested, n_bodies, profile, field, testset)
 
     def cell(e, a, trained, tested):
         return _cell(results(e, a, trained, tested), len(seeds), paper.get((e, trained, tested, a)),
@@ -3636,7 +3639,7 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     counts = {s: sum(v == s for v in before.values()) for s in ("evaluated", "trained", "missing", "broken")}
     broken = {c: artifacts.problem(c) for c in cells if before[c] == "broken"}
     missing = [c for c in cells if before[c] == "missing"]
-    measured = measured_train_s(root, profile)
+    measured = measured_train_s(artifacts, profile)
     priced = {(c.source.env, c.source.arch) for c in missing} & set(measured)
     cpu_h = estimate_cpu_s(missing, profile, n_bodies,
                            trained=lambda c: artifacts.trained(c, profile) is not None, measured=measured) / 3600
@@ -3651,10 +3654,10 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
         todo = []
     if todo and executor == "ray":
         start_ray(address)
-        root = str(Path(root).resolve())   # the path every node sees
-    failed = run_grid(root, todo, profile, n_bodies, jobs, train_missing, log=log, executor=executor,
+        artifacts = Artifacts(Path(root).resolve())   # the path every node sees
+    failed = run_grid(artifacts, todo, profile, n_bodies, jobs, train_missing, log=log, executor=executor,
                       cpus_per_cell=cpus_per_cell, testset=testset) if todo else {}
-    built = {label: build_table(label, root, envs, sigmas, seeds, profile, n_bodies, compare_paper, testset)
+    built = {label: build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies, compare_paper, testset)
              for label in tables}
     return GridReport(before, todo, failed, built, [c for c in missing if not train_missing], cpu_h, broken)
 
@@ -4109,7 +4112,7 @@ def fig_paper(ctx):
     columns = [(e, sigma) for e in ENV_NAMES for sigma in SIGMAS_TRAIN]
     rows = []
     for label in PAIR_TABLES:
-        table = build_table(label, ctx["artifacts"].root, ENV_NAMES, SIGMAS_TRAIN, ctx["seeds"], ctx["profile"],
+        table = build_table(label, ctx["artifacts"], ENV_NAMES, SIGMAS_TRAIN, ctx["seeds"], ctx["profile"],
                             ctx["n_bodies"], compare_paper=True)
         rows.append({(v["env"], v["sigma"]): v for v in table["verdicts"]})
     from matplotlib.colors import to_rgb
@@ -4957,7 +4960,7 @@ def bench_grid_jobs(root):
     wall = {}
     for jobs in (1, 2):
         t0 = time.perf_counter()
-        run_grid(Path(root) / f"jobs{jobs}", cells, "smoke", 3, jobs, True, log=lambda *_: None)
+        run_grid(Artifacts(Path(root) / f"jobs{jobs}"), cells, "smoke", 3, jobs, True, log=lambda *_: None)
         wall[jobs] = time.perf_counter() - t0
     return [f"reproduce --train tiny smoke grid ({len(cells)} cells, 3 test bodies): --jobs 1 {wall[1]:.1f} s, "
             f"--jobs 2 {wall[2]:.1f} s, speed-up {wall[1] / wall[2]:.2f}x (target >= 1.7x)"]

@@ -395,7 +395,7 @@ def test_an_eval_on_the_papers_bodies_is_its_own_file_and_compares_body_by_body(
     artifacts = dmap.Artifacts(tmp_path)
     got = {t: artifacts.results(cell.point, [0], 0.3, 2, testset=t)[0] for t in dmap.TESTSETS}
     assert not np.array_equal(got["ours"], got["paper"])                 # other bodies, other returns
-    table = dmap.build_table("tab:ood_sigma_03", tmp_path, ["hopper"], [0.3], [0], "smoke", 2, True, "paper")
+    table = dmap.build_table("tab:ood_sigma_03", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0], "smoke", 2, True, "paper")
     c = table["rows"][1][-1][0]                                          # Hopper σ=0.3, Simple
     theirs = np.mean(list(dmap.paper_returns()["hopper", "simple", 0.3, 0.3].values()), axis=0)[:2]
     assert c["vs_paper"][0] == pytest.approx(np.mean(got["paper"] - theirs))
@@ -1442,7 +1442,7 @@ Paired t-test over the test bodies, on per-body means over the seeds both arms h
 
 def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 12.0})
-    table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    table = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke")
     assert dmap.render_table(table, "md") == EXPECTED_TCN_DMAP
     tex, csv = dmap.render_table(table, "tex"), dmap.render_table(table, "csv")
     assert r"$\sigma$ = 0.3 & $1014 \pm 14$, 0.02\,m/s$^{\dagger}$ & {\boldmath\bfseries $1028 \pm 14$, 0.45\,m/s} \\" in tex
@@ -1454,10 +1454,10 @@ def test_table_from_fixture_files_matches_the_stored_markdown(tmp_path):
     assert float(values["Hopper DMAP mean"]) == pytest.approx(1028, abs=1)
     assert tests[1] == "Hopper σ = 0.3: DMAP − TCN = +14 per body, p = 1.3e-09 (2 seed(s) paired)"
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 2.0})   # a small gap: p > 0.001, no bold
-    table = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    table = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke")
     res = [dmap.Artifacts(tmp_path).results(dmap.Point("hopper", a, 0.3), [0, 1], 0.3) for a in ("tcn", "dmap")]
     assert dmap.paired_test(*res)[1] > 1e-3 and not any(bold for _, bold in table["rows"][0])
-    compared = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
+    compared = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
     assert "(paper 1368 ± 20)" in dmap.cell_text(compared["rows"][0][1][0])   # the paper's Hopper TCN at sigma 0.3
 
 
@@ -1474,8 +1474,8 @@ def test_the_typed_in_marks_are_the_papers():
 
 def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 12.0, "simple": 0.0, "oracle": 12.0})
-    tcn = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper", "ant"], [0.3], [0, 1], "smoke", compare_paper=True)
-    simple = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
+    tcn = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper", "ant"], [0.3], [0, 1], "smoke", compare_paper=True)
+    simple = dmap.build_table("tab:simple_oracle", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke", compare_paper=True)
     # the paper marks TCN > DMAP on Hopper 0.3: ours DMAP > TCN disagrees; no Ant cells: untested
     assert [v["agreement"] for v in tcn["verdicts"]] == ["disagree", "untested"]
     assert [(v["ours"], v["agreement"]) for v in simple["verdicts"]] == [("oracle", "agree")]   # paper: Oracle
@@ -1488,7 +1488,7 @@ def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
     assert rows[-3][:5] == ["paper verdict", "hopper", "0.3", "tcn", "dmap"] and rows[-3][-1] == "disagree"
     assert rows[-2][-1] == "untested" and rows[-1] == ["within 10% of the paper's mean", "0", "2"]
     assert "  % - Ant σ = 0.3: paper DMAP > TCN; ours untested (no cells): untested" in dmap.render_table(tcn, "tex")
-    plain = dmap.build_table("tab:tcn_dmap_iid", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    plain = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke")
     assert "verdicts" not in plain and "paper" not in dmap.render_table(plain, "md")
 
 
@@ -1512,7 +1512,7 @@ def test_bold_goes_to_the_arm_the_paired_test_favours(tmp_path):
     body = np.random.default_rng(0).normal(1000, 200, 100)
     for arch, seed, shift in (("simple", 0, 0.0), ("simple", 1, 200.0), ("oracle", 0, 50.0)):
         _write_eval(tmp_path, dmap.Cell("hopper", arch, 0.3, seed), 0.3, returns=(body + shift).tolist())
-    table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    table = dmap.build_table("tab:simple_oracle", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke")
     (_, (simple, simple_bold), (oracle, oracle_bold)), = table["rows"]
     assert simple["mean"] > oracle["mean"] and oracle_bold and not simple_bold
     assert table["tests"] == ["Hopper σ = 0.3: Oracle − Simple = +50 per body, p = 0 (1 seed(s) paired)"]
@@ -1586,8 +1586,8 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
         _stand_in_cell(tmp_path, dmap.Cell("hopper", "simple", 0.3, seed), "smoke")
         meta = tmp_path / "hopper" / "simple" / "sigma0.3" / f"seed{seed}" / "meta.json"
         meta.write_text(json.dumps(json.loads(meta.read_text()) | {"wall_s": wall_s}))
-    assert dmap.measured_train_s(tmp_path, "smoke") == {("hopper", "simple"): 200.0}
-    assert dmap.measured_train_s(tmp_path, "medium") == {}
+    assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "smoke") == {("hopper", "simple"): 200.0}
+    assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "medium") == {}
 
 
 def test_reproduce_bad_input_is_one_clear_line(tmp_path):
@@ -1684,7 +1684,7 @@ def test_a_grid_logs_the_cells_being_trained(tmp_path):
     dmap.write_atomic(dmap.Artifacts(tmp_path).dir(idle) / "curve.csv",   # written before the grid began
                       "round,env_step,samples,student_return,regression_loss\n3,9,1200,610.3,0.01\n")
     lines = []
-    with dmap._heartbeat(tmp_path, [growing, idle, dmap.Cell("hopper", "tcn", 0.3, 0)], "medium", lines.append, 0.1):
+    with dmap._heartbeat(dmap.Artifacts(tmp_path), [growing, idle, dmap.Cell("hopper", "tcn", 0.3, 0)], "medium", lines.append, 0.1):
         time.sleep(0.05)
         dmap.write_atomic(dmap.Artifacts(tmp_path).dir(growing) / "curve.csv",
                           "env_step,wall_s,updates,episodes,train_return,train_speed\n10000,720,2500,40,871.6,0.35\n")
@@ -1903,7 +1903,7 @@ def test_table_cells_from_result_files(tmp_path):
             returns = rng.normal(1000 + shift, 50, 100)
             data[arch, seed] = returns
             _write_eval(tmp_path, dmap.Cell("hopper", arch, 0.3, seed), 0.3, returns=returns.tolist(), lengths=[1000] * 100)
-    table = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1], "smoke")
+    table = dmap.build_table("tab:simple_oracle", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke")
     all_simple = np.concatenate([data["simple", 0], data["simple", 1]])
     simple_cell, oracle_cell = table["rows"][0][1], table["rows"][0][2]
     assert not simple_cell[1] and dmap.cell_text(simple_cell[0]) == f"{all_simple.mean():.0f} ± {stats.sem(all_simple):.0f}, speed —"
@@ -1915,7 +1915,7 @@ def test_table_cells_from_result_files(tmp_path):
     assert diff == pytest.approx(np.mean(data["oracle", 0] + data["oracle", 1] - data["simple", 0] - data["simple", 1]) / 2)
     assert f"Hopper σ = 0.3: Oracle − Simple = {diff:+.0f} per body, p = {p:.2g} (2 seed(s) paired)" in table["tests"]
     assert p < 1e-3 and oracle_cell[1] is True
-    partial = dmap.build_table("tab:simple_oracle", tmp_path, ["hopper"], [0.3], [0, 1, 2], "smoke")
+    partial = dmap.build_table("tab:simple_oracle", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1, 2], "smoke")
     assert "(2/3 seeds)" in dmap.cell_text(partial["rows"][0][1][0])
 
 
@@ -1926,7 +1926,7 @@ def figure_grid(tmp_path_factory):
     """Smoke cells, one seed: hopper sigma 0.3 (every arch, evaluated on 3 bodies) and ant dmap."""
     root = tmp_path_factory.mktemp("figures")
     cells = [("hopper", a, 0.3, 0) for a in ("simple", "oracle", "tcn", "dmap", "rma")] + [("ant", "dmap", 0.3, 0)]
-    assert not dmap.run_grid(root, cells, "smoke", 3, 2, True, log=lambda *_: None)   # 2 jobs: CI has 2 cores
+    assert not dmap.run_grid(dmap.Artifacts(root), cells, "smoke", 3, 2, True, log=lambda *_: None)   # 2 jobs: CI has 2 cores
     return root
 
 
