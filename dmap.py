@@ -3,9 +3,11 @@
 DMAP: a Distributed Morphological Attention Policy for Learning to Locomote with a
 Changing Body (Chiappa, Marin Vargas, Mathis, NeurIPS 2022). One file, read top to bottom:
 constants, profiles and the arch records -> I/O helpers -> the body records, morphology,
-environments and the history H(t) -> networks -> SAC -> replay and env workers -> cells and
-artifacts -> training -> evaluation and statistics -> the reproduce grid -> the paper's values and
-the tables -> figures -> CLI -> appendix (the authors' release, benchmarks).
+environments and the history H(t) -> replay and env workers -> networks -> SAC -> cells and
+artifacts -> training -> evaluation and statistics -> the reproduce grid -> the authors' release
+-> the paper's values and the tables -> figures -> benchmarks -> CLI. Each function comes after
+what it calls (but for pairs that call each other: Cell and Point, Artifacts and the policy
+check, `train` and RMA's Oracle), so the file also reads bottom-up.
 The README states every design decision the paper leaves open; `python dmap.py --help` lists the commands.
 """
 from __future__ import annotations
@@ -835,10 +837,310 @@ def load_testset(env_name, sigma, testset="ours"):
 
 
 # =============================================================================================
-# 4. Networks
+# 4. Replay and env workers
+# Owns the replay buffer (histories gathered by index), the prioritised sum tree and the
+# env worker processes with their process-wide settings (malloc's too). Uses sections 1 and 3.
+# =============================================================================================
+
+def _last_of_each(idx, value):
+    """The distinct indices of idx with the value of each one's last occurrence. A batch sampled
+    with replacement repeats slots; an indexed write with repeats is undefined (on CUDA any copy
+    may win, run to run), and the CPU's serial write keeps the last one: so do we, everywhere."""
+    uniq, inverse = torch.unique(idx, return_inverse=True)
+    if len(uniq) == len(idx):
+        return idx, value
+    position = torch.arange(len(idx), device=idx.device)
+    last = torch.zeros(len(uniq), dtype=torch.long, device=idx.device).scatter_reduce_(
+        0, inverse, position, "amax", include_self=False)
+    return uniq, value[last]
+
+
+class SumTree:
+    """Priorities in a 64-ary sum tree (float64, on the replay's device); batched O(log n) ops.
+
+    Wide nodes keep the tree 3-4 levels deep for a million slots, so one batched find or set is
+    a few dozen tensor ops rather than the ~130 of a binary tree (the ops, not the flops, cost).
+    A min tree of the same shape beside it gives the smallest positive priority from its top K
+    entries (RLlib's MinSegmentTree), where a scan of every leaf took ~9 % of an Oracle update.
+    """
+    K = 64
+
+    def __init__(self, n, device):
+        sizes = [-(-n // self.K) * self.K]                   # each level padded to whole nodes
+        while sizes[-1] > self.K:
+            sizes.append(-(-sizes[-1] // self.K ** 2) * self.K)
+        self.n = n
+        self.tree = torch.zeros(sum(sizes), dtype=torch.float64, device=device)
+        self.levels = list(torch.split(self.tree, sizes))   # leaves first; views into one tensor
+        self.min_tree = torch.full((sum(sizes),), torch.inf, dtype=torch.float64, device=device)
+        self.mins = list(torch.split(self.min_tree, sizes))  # the same shape; 0 (empty) counts as inf
+
+    def total(self):
+        return self.levels[-1].cumsum(0)[-1]
+
+    def min_positive(self):
+        """The smallest priority of a sampleable slot (retired and empty slots hold 0)."""
+        return self.mins[-1].min()
+
+    def leaves(self, idx):
+        return self.levels[0][idx]
+
+    def set(self, idx, value):
+        idx, value = _last_of_each(idx, value)
+        self.levels[0][idx] = value
+        self.mins[0][idx] = torch.where(value > 0, value, torch.inf)
+        for i in range(1, len(self.levels)):
+            idx = idx // self.K
+            self.levels[i][idx] = self.levels[i - 1].view(-1, self.K)[idx].cumsum(1)[:, -1]
+            self.mins[i][idx] = self.mins[i - 1].view(-1, self.K)[idx].amin(1)
+
+    def find(self, u):
+        """The leaf where the running sum of priorities passes u, never a zero-priority leaf."""
+        i = torch.zeros_like(u, dtype=torch.long)
+        for level in reversed(self.levels):
+            c = F.pad(level.view(-1, self.K)[i].cumsum(1), (1, 0))         # (B, K + 1), c[:, 0] = 0
+            u = torch.minimum(u, torch.nextafter(c[:, -1], c[:, 0]))       # below the node's sum, whatever the rounding
+            pick = torch.searchsorted(c, u[:, None], right=True) - 1       # c[pick] <= u < c[pick + 1]
+            u = u - c.gather(1, pick)[:, 0]
+            i = i * self.K + pick[:, 0]
+        return i
+
+    def state_dict(self):
+        return self.levels[0][:self.n].cpu().clone()
+
+    def load_state_dict(self, leaves):
+        if leaves.shape != (self.n,):
+            raise DmapError(f"the checkpoint's priority tree has shape {tuple(leaves.shape)}, not ({self.n},): "
+                            f"it comes from an older replay layout; rerun with --force to retrain")
+        self.set(torch.arange(self.n, device=self.tree.device), leaves.to(self.tree.device))
+
+
+def memory_bytes(device):
+    """The device's memory in bytes (the machine's RAM for the CPU); None where it can't be read."""
+    try:
+        if device.type == "cuda":
+            return torch.cuda.get_device_properties(device).total_memory
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError, RuntimeError):
+        return None
+
+
+class Replay:
+    """Each transition stored once, one stream per env worker; H(t) gathered by index.
+
+    Slot j of stream e holds the pair (s_j, a_j), r_j, s'_j, done_j (terminated; with
+    time_limit terminal also at the time limit), the body p_j and k_j, the steps since its
+    episode began. H at j is the pairs j-T..j-1 of that stream, zero
+    where the distance exceeds k_j (before the episode began); H at j+1 is the pairs j-T+1..j.
+    A slot is sampled only while the T slots before it still hold its history.
+    """
+
+    def __init__(self, env_name, n_envs, capacity, prioritized, device="cpu", per_weights="buffer"):
+        n_s, n_a, n_p = ENV[env_name].dims
+        self.per_weights = check_choice("per_weights", per_weights, SAC_CHOICES["per_weights"])
+        self.n_s, self.n_envs, self.cap, self.device = n_s, n_envs, capacity // n_envs, torch.device(device)
+        if self.cap <= 2 * T:
+            raise DmapError(f"--buffer-size {capacity} is too small for {n_envs} envs (--num-envs): give at least "
+                            f"{(2 * T + 1) * n_envs}")
+        shapes = {"pair": (n_s + n_a,), "next_state": (n_s,), "reward": (), "terminated": (),
+                  "morphology": (n_p,), "k": ()}
+        need = n_envs * self.cap * (4 * sum(math.prod(v) for v in shapes.values()) + (16 if prioritized else 0))
+        if need > (have := memory_bytes(self.device) or math.inf):   # torch's own error names no flag
+            raise DmapError(f"--buffer-size {capacity} needs {need / 2**30:.1f} GiB of replay, more than the "
+                            f"{have / 2**30:.1f} GiB of this {self.device.type}")
+        self.data = {key: torch.zeros((n_envs, self.cap) + shape, device=self.device,
+                                      dtype=torch.int32 if key == "k" else torch.float32)
+                     for key, shape in shapes.items()}
+        self.n = 0  # transitions written per stream (the streams advance in lockstep)
+        self.tree = SumTree(n_envs * self.cap, self.device) if prioritized else None
+        self.max_priority = 1.0
+        self._pending = {}  # (stream, slot) -> priority, not yet in the tree
+
+    def nbytes(self):
+        tree = 0 if self.tree is None else (self.tree.tree.numel() + self.tree.min_tree.numel()) * 8
+        return sum(v.numel() * v.element_size() for v in self.data.values()) + tree
+
+    def add(self, state, action, reward, next_state, terminated, morphology, k):
+        """One step of every env stream (arrays with a leading n_envs axis)."""
+        slot = self.n % self.cap
+        rows = {"pair": np.concatenate([state, action], 1), "next_state": next_state, "reward": reward,
+                "terminated": terminated, "morphology": morphology, "k": k}
+        for key, value in rows.items():
+            self.data[key][:, slot] = torch.as_tensor(np.asarray(value), device=self.device).to(self.data[key].dtype)
+        if self.tree is not None:   # priorities go into the tree in one batch, before the next sample
+            retired = self.n - self.cap + T          # its history is about to be overwritten
+            self._pending.update({(e, slot): self.max_priority for e in range(self.n_envs)})
+            if retired >= 0:
+                self._pending.update({(e, retired % self.cap): 0.0 for e in range(self.n_envs)})
+        self.n += 1
+
+    def _flush(self):
+        """Write the priorities of the slots added since the last sample (the last value per slot)."""
+        if self.tree is not None and self._pending:
+            slots = torch.tensor([e * self.cap + j for e, j in self._pending], device=self.device)
+            self.tree.set(slots, torch.tensor(list(self._pending.values()), dtype=torch.float64, device=self.device))
+            self._pending = {}
+
+    def sample(self, batch_size, history=True):
+        """(slots, batch, importance weights or None); uses torch's global RNG on the device."""
+        self._flush()
+        lo = max(0, self.n - self.cap + T)
+        if self.tree is None:
+            j = torch.randint(lo, self.n, (batch_size,), device=self.device) % self.cap
+            e = torch.randint(self.n_envs, (batch_size,), device=self.device)
+            slots, weights = e * self.cap + j, None
+        else:
+            total = self.tree.total()
+            slots = self.tree.find(torch.rand(batch_size, dtype=torch.float64, device=self.device) * total)
+            n = self.n_envs * (self.n - lo)
+            weights = (n * self.tree.leaves(slots) / total) ** -PER_BETA
+            # RLlib divides by the largest weight a stored slot could get (from the smallest
+            # priority), so a batch of only high-priority slots keeps weights below 1
+            largest = (n * self.tree.min_positive() / total) ** -PER_BETA if self.per_weights == "buffer" \
+                else weights.max()
+            weights = (weights / largest).float()
+        return slots, self.gather(slots, history), weights
+
+    def gather(self, slots, history=True):
+        """The SAC batch (section 6) at these slots; without `history` (Simple, Oracle) only the
+        previous pair is gathered, 2 pairs instead of T + 1 = 31."""
+        e, j = slots // self.cap, slots % self.cap
+        back = T if history else 1
+        d = torch.arange(back, -1, -1, device=self.device)                    # back..0 steps back
+        valid = d <= self.data["k"][e, j, None]                                 # (B, back + 1)
+        pairs = self.data["pair"][e[:, None], (j[:, None] - d) % self.cap]      # (B, back + 1, C)
+        pairs = torch.where(valid[..., None], pairs, 0.0)
+        n_s, p = self.n_s, self.data["morphology"][e, j]
+        action = pairs[:, -1, n_s:]
+        obs = {"state": pairs[:, -1, :n_s], "prev_action": pairs[:, -2, n_s:], "morphology": p}
+        next_obs = {"state": self.data["next_state"][e, j], "prev_action": action, "morphology": p}
+        if history:
+            obs["history"], next_obs["history"] = pairs[:, :T].transpose(1, 2), pairs[:, 1:].transpose(1, 2)
+        return {"obs": obs, "next_obs": next_obs, "action": action,
+                "reward": self.data["reward"][e, j], "done": self.data["terminated"][e, j]}
+
+    def update_priorities(self, slots, td):
+        priority = (td.double() + PER_EPS) ** PER_ALPHA
+        self.tree.set(slots, priority)
+        self.max_priority = max(self.max_priority, float(priority.max()))
+
+    def state_dict(self):
+        self._flush()
+        filled = min(self.n, self.cap)
+        return {"n": self.n, "max_priority": self.max_priority,
+                "data": {k: v[:, :filled].cpu().clone() for k, v in self.data.items()},
+                "tree": None if self.tree is None else self.tree.state_dict()}
+
+    def load_state_dict(self, state):
+        self.n, self.max_priority = state["n"], state["max_priority"]
+        for key, value in state["data"].items():
+            self.data[key][:, :value.shape[1]] = value.to(self.device)
+        if self.tree is not None:
+            self.tree.load_state_dict(state["tree"])
+
+
+# --- Env workers ------------------------------------------------------------------------------
+
+# The process-wide settings, made once by init_process() at the start of a CLI command, a test
+# session or a Ray task; nothing happens at import.
+PROCESS = {"malloc_tuned": False, "env_worker_start": "fork"}
+
+
+def keep_freed_memory():
+    """Make glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
+
+    An update allocates MB-sized temporaries (TCN's per-step MLP over B x T rows, DMAP's conv
+    over C x B rows). With glibc's defaults, depending on the heap's layout, many of them go back
+    to the kernel (unmapped, or trimmed off the heap) and every page faults in again next time:
+    7-10 M minor faults in 2000 hopper DMAP updates, ~15 % of a training run (bench --what
+    update prints the ratio). 32 MiB is glibc's largest mmap threshold.
+    DMAP_MALLOC_DEFAULTS=1 keeps glibc's defaults (the bench's baseline).
+    """
+    import ctypes
+    import platform
+    if platform.libc_ver()[0] != "glibc" or os.environ.get("DMAP_MALLOC_DEFAULTS") == "1":
+        return False
+    libc = ctypes.CDLL(None)
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
+
+
+def init_process(env_worker_start="fork"):
+    """Tune malloc for the update's temporaries (keep_freed_memory) and say how env workers
+    start: fork is instant; a Ray task (a threaded process) needs "forkserver"."""
+    PROCESS.update(malloc_tuned=keep_freed_memory(), env_worker_start=env_worker_start)
+    if env_worker_start == "forkserver":   # the server imports this file once; each env worker forks from it
+        import multiprocessing
+        multiprocessing.get_context("forkserver").set_forkserver_preload([__name__])
+    return PROCESS
+
+
+def _die_with_parent():
+    """A worker process (env or eval): Ctrl-C or SIGTERM to the process group is the parent's to
+    handle (it checkpoints and closes us); if the parent dies (SIGKILL), Linux kills us with it,
+    at once and silently, instead of our failing on its broken pipe."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    if sys.platform == "linux":
+        import ctypes
+        PR_SET_PDEATHSIG = 1
+        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+
+
+def _worker_env(env_name, sigma, max_episode_steps, trainer_pid):
+    """Runs in each env worker process, and once in the trainer itself: AsyncVectorEnv builds a
+    dummy env there for its spaces, and the trainer must keep its signals and its own life."""
+    if os.getpid() != trainer_pid:
+        _die_with_parent()
+    return make_env(env_name, sigma, max_episode_steps=max_episode_steps)
+
+
+class Rollout:
+    """n_envs envs stepping in worker processes; tracks each stream's body, k and return.
+    time_limit="terminal" stores a time-limit end as terminal (RLlib's way), else as truncated."""
+
+    def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS, time_limit="bootstrap"):
+        self.limit_is_terminal = check_choice("time_limit", time_limit, SAC_CHOICES["time_limit"]) == "terminal"
+        fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps, os.getpid())] * n_envs
+        self.envs = gym.vector.AsyncVectorEnv(fns, context=PROCESS["env_worker_start"],
+                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        self.obs, info = self.envs.reset(seed=seed)
+        self.morphology = info["morphology"].astype(np.float32)
+        self.k = np.zeros(n_envs, np.int32)
+        self.ep_return = np.zeros(n_envs)
+
+    def obs_tensors(self, device):
+        obs = dict(self.obs, morphology=self.morphology)
+        return {key: torch.as_tensor(value, device=device) for key, value in obs.items()}
+
+    def step(self, action, replay, work=None):
+        """Step every env with `action` while `work()` runs here; store the transitions and return
+        the finished episodes as (return, forward speed m/s) pairs."""
+        self.envs.step_async(action)
+        if work is not None:
+            work()
+        obs, reward, terminated, truncated, info = self.envs.step_wait()
+        ended = terminated | truncated
+        next_state = obs["state"].copy()
+        if ended.any():
+            next_state[ended] = np.stack([o["state"] for o in info["final_obs"][ended]])
+        done = ended if self.limit_is_terminal else terminated
+        replay.add(self.obs["state"], action, reward, next_state, done, self.morphology, self.k)
+        self.ep_return += reward
+        speed = info["final_info"]["speed"][ended] if ended.any() else []
+        finished = list(zip(self.ep_return[ended].tolist(), np.asarray(speed, float).tolist()))
+        self.ep_return[ended], self.k = 0.0, np.where(ended, 0, self.k + 1).astype(np.int32)
+        self.obs, self.morphology = obs, info["morphology"].astype(np.float32)
+        return finished
+
+    def close(self):
+        self.envs.close()
+
+
+# =============================================================================================
+# 5. Networks
 # Owns every actor and critic (paper §3, Appendix table "Parameters of SAC"), the arch registry
-# and the encoders' precision and conv. Uses
-# sections 1-2 and torch.
+# and the encoders' precision and conv. Uses sections 1 and 3, and torch.
 # Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
 # =============================================================================================
 
@@ -878,6 +1180,9 @@ def default_conv(arch, device_type="cpu"):
     return "banded" if fast else "conv1d"
 
 
+BF16_MIN_BATCH = 64
+
+
 def precision_reason(arch, precision, device_type):
     """Why a run has this precision, for its log line."""
     if not ARCH[arch].encoder:
@@ -904,9 +1209,6 @@ def in_banded(conv, history):
 # bf16 pays off on the update's batches (256 samples: thousands of encoder rows); on the few
 # samples of acting (one per env worker) its casts cost more than it saves (DMAP at 2 samples:
 # 1.24 ms vs 0.72 ms fp32), so smaller batches, acting and eval (EVAL_BATCH) included, run fp32.
-BF16_MIN_BATCH = 64
-
-
 def in_bf16(precision, history):
     """Whether a history encoder runs this batch in bf16."""
     return precision == "bf16" and history.shape[0] >= BF16_MIN_BATCH
@@ -1009,6 +1311,12 @@ def relu_mlp(seq, x, bf16):
     return x.reshape(*lead, -1)
 
 
+def conv_out_len(length):
+    for k, stride in CONV:
+        length = (length - k) // stride + 1
+    return length
+
+
 class TemporalConv(nn.Module):
     """The TCN stack: Conv1d with 32 filters, k [5, 3, 3], s [4, 1, 1], no padding, ReLU.
 
@@ -1045,12 +1353,6 @@ class TemporalConv(nn.Module):
             w = torch.cat([conv.weight.flatten(), conv.weight.new_zeros(1)])[getattr(self, f"band{i}")]
             x = linear_relu(x, w, conv.bias.repeat_interleave(w.shape[0] // CONV_FILTERS))
         return x
-
-
-def conv_out_len(length):
-    for k, stride in CONV:
-        length = (length - k) // stride + 1
-    return length
 
 
 def squash_head(out, n_a):
@@ -1246,30 +1548,11 @@ def n_params(module, trainable_only=False):
 
 
 # =============================================================================================
-# 5. Soft Actor-Critic
-# Owns the SAC losses, one gradient update (the paper's Appendix, "Hyperparameters") and the malloc setting its
-# temporaries want. Uses section 4.
+# 6. Soft Actor-Critic
+# Owns the SAC losses and one gradient update (the paper's Appendix, "Hyperparameters").
+# Uses sections 1, 3 and 5.
 # A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
 # =============================================================================================
-
-def keep_freed_memory():
-    """Make glibc's malloc keep freed memory for reuse instead of handing it back to the kernel.
-
-    An update allocates MB-sized temporaries (TCN's per-step MLP over B x T rows, DMAP's conv
-    over C x B rows). With glibc's defaults, depending on the heap's layout, many of them go back
-    to the kernel (unmapped, or trimmed off the heap) and every page faults in again next time:
-    7-10 M minor faults in 2000 hopper DMAP updates, ~15 % of a training run (bench --what
-    update prints the ratio). 32 MiB is glibc's largest mmap threshold.
-    DMAP_MALLOC_DEFAULTS=1 keeps glibc's defaults (the bench's baseline).
-    """
-    import ctypes
-    import platform
-    if platform.libc_ver()[0] != "glibc" or os.environ.get("DMAP_MALLOC_DEFAULTS") == "1":
-        return False
-    libc = ctypes.CDLL(None)
-    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
-    return bool(libc.mallopt(M_MMAP_THRESHOLD, 32 << 20) and libc.mallopt(M_TRIM_THRESHOLD, 1 << 30))
-
 
 def squashed_sample(mean, log_std):
     """a = tanh(u), u ~ N(mean, std), and log pi(a) with the tanh change of variables."""
@@ -1378,303 +1661,11 @@ def random_batch(env_name, batch_size, device="cpu", generator=None):
 
 
 # =============================================================================================
-# 6. Replay and env workers
-# Owns the replay buffer (histories gathered by index), the prioritised sum tree and the
-# env worker processes with their process-wide settings. Uses sections 1-5.
-# =============================================================================================
-
-def _last_of_each(idx, value):
-    """The distinct indices of idx with the value of each one's last occurrence. A batch sampled
-    with replacement repeats slots; an indexed write with repeats is undefined (on CUDA any copy
-    may win, run to run), and the CPU's serial write keeps the last one: so do we, everywhere."""
-    uniq, inverse = torch.unique(idx, return_inverse=True)
-    if len(uniq) == len(idx):
-        return idx, value
-    position = torch.arange(len(idx), device=idx.device)
-    last = torch.zeros(len(uniq), dtype=torch.long, device=idx.device).scatter_reduce_(
-        0, inverse, position, "amax", include_self=False)
-    return uniq, value[last]
-
-
-class SumTree:
-    """Priorities in a 64-ary sum tree (float64, on the replay's device); batched O(log n) ops.
-
-    Wide nodes keep the tree 3-4 levels deep for a million slots, so one batched find or set is
-    a few dozen tensor ops rather than the ~130 of a binary tree (the ops, not the flops, cost).
-    A min tree of the same shape beside it gives the smallest positive priority from its top K
-    entries (RLlib's MinSegmentTree), where a scan of every leaf took ~9 % of an Oracle update.
-    """
-    K = 64
-
-    def __init__(self, n, device):
-        sizes = [-(-n // self.K) * self.K]                   # each level padded to whole nodes
-        while sizes[-1] > self.K:
-            sizes.append(-(-sizes[-1] // self.K ** 2) * self.K)
-        self.n = n
-        self.tree = torch.zeros(sum(sizes), dtype=torch.float64, device=device)
-        self.levels = list(torch.split(self.tree, sizes))   # leaves first; views into one tensor
-        self.min_tree = torch.full((sum(sizes),), torch.inf, dtype=torch.float64, device=device)
-        self.mins = list(torch.split(self.min_tree, sizes))  # the same shape; 0 (empty) counts as inf
-
-    def total(self):
-        return self.levels[-1].cumsum(0)[-1]
-
-    def min_positive(self):
-        """The smallest priority of a sampleable slot (retired and empty slots hold 0)."""
-        return self.mins[-1].min()
-
-    def leaves(self, idx):
-        return self.levels[0][idx]
-
-    def set(self, idx, value):
-        idx, value = _last_of_each(idx, value)
-        self.levels[0][idx] = value
-        self.mins[0][idx] = torch.where(value > 0, value, torch.inf)
-        for i in range(1, len(self.levels)):
-            idx = idx // self.K
-            self.levels[i][idx] = self.levels[i - 1].view(-1, self.K)[idx].cumsum(1)[:, -1]
-            self.mins[i][idx] = self.mins[i - 1].view(-1, self.K)[idx].amin(1)
-
-    def find(self, u):
-        """The leaf where the running sum of priorities passes u, never a zero-priority leaf."""
-        i = torch.zeros_like(u, dtype=torch.long)
-        for level in reversed(self.levels):
-            c = F.pad(level.view(-1, self.K)[i].cumsum(1), (1, 0))         # (B, K + 1), c[:, 0] = 0
-            u = torch.minimum(u, torch.nextafter(c[:, -1], c[:, 0]))       # below the node's sum, whatever the rounding
-            pick = torch.searchsorted(c, u[:, None], right=True) - 1       # c[pick] <= u < c[pick + 1]
-            u = u - c.gather(1, pick)[:, 0]
-            i = i * self.K + pick[:, 0]
-        return i
-
-    def state_dict(self):
-        return self.levels[0][:self.n].cpu().clone()
-
-    def load_state_dict(self, leaves):
-        if leaves.shape != (self.n,):
-            raise DmapError(f"the checkpoint's priority tree has shape {tuple(leaves.shape)}, not ({self.n},): "
-                            f"it comes from an older replay layout; rerun with --force to retrain")
-        self.set(torch.arange(self.n, device=self.tree.device), leaves.to(self.tree.device))
-
-
-def memory_bytes(device):
-    """The device's memory in bytes (the machine's RAM for the CPU); None where it can't be read."""
-    try:
-        if device.type == "cuda":
-            return torch.cuda.get_device_properties(device).total_memory
-        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError, RuntimeError):
-        return None
-
-
-class Replay:
-    """Each transition stored once, one stream per env worker; H(t) gathered by index.
-
-    Slot j of stream e holds the pair (s_j, a_j), r_j, s'_j, done_j (terminated; with
-    time_limit terminal also at the time limit), the body p_j and k_j, the steps since its
-    episode began. H at j is the pairs j-T..j-1 of that stream, zero
-    where the distance exceeds k_j (before the episode began); H at j+1 is the pairs j-T+1..j.
-    A slot is sampled only while the T slots before it still hold its history.
-    """
-
-    def __init__(self, env_name, n_envs, capacity, prioritized, device="cpu", per_weights="buffer"):
-        n_s, n_a, n_p = ENV[env_name].dims
-        self.per_weights = check_choice("per_weights", per_weights, SAC_CHOICES["per_weights"])
-        self.n_s, self.n_envs, self.cap, self.device = n_s, n_envs, capacity // n_envs, torch.device(device)
-        if self.cap <= 2 * T:
-            raise DmapError(f"--buffer-size {capacity} is too small for {n_envs} envs (--num-envs): give at least "
-                            f"{(2 * T + 1) * n_envs}")
-        shapes = {"pair": (n_s + n_a,), "next_state": (n_s,), "reward": (), "terminated": (),
-                  "morphology": (n_p,), "k": ()}
-        need = n_envs * self.cap * (4 * sum(math.prod(v) for v in shapes.values()) + (16 if prioritized else 0))
-        if need > (have := memory_bytes(self.device) or math.inf):   # torch's own error names no flag
-            raise DmapError(f"--buffer-size {capacity} needs {need / 2**30:.1f} GiB of replay, more than the "
-                            f"{have / 2**30:.1f} GiB of this {self.device.type}")
-        self.data = {key: torch.zeros((n_envs, self.cap) + shape, device=self.device,
-                                      dtype=torch.int32 if key == "k" else torch.float32)
-                     for key, shape in shapes.items()}
-        self.n = 0  # transitions written per stream (the streams advance in lockstep)
-        self.tree = SumTree(n_envs * self.cap, self.device) if prioritized else None
-        self.max_priority = 1.0
-        self._pending = {}  # (stream, slot) -> priority, not yet in the tree
-
-    def nbytes(self):
-        tree = 0 if self.tree is None else (self.tree.tree.numel() + self.tree.min_tree.numel()) * 8
-        return sum(v.numel() * v.element_size() for v in self.data.values()) + tree
-
-    def add(self, state, action, reward, next_state, terminated, morphology, k):
-        """One step of every env stream (arrays with a leading n_envs axis)."""
-        slot = self.n % self.cap
-        rows = {"pair": np.concatenate([state, action], 1), "next_state": next_state, "reward": reward,
-                "terminated": terminated, "morphology": morphology, "k": k}
-        for key, value in rows.items():
-            self.data[key][:, slot] = torch.as_tensor(np.asarray(value), device=self.device).to(self.data[key].dtype)
-        if self.tree is not None:   # priorities go into the tree in one batch, before the next sample
-            retired = self.n - self.cap + T          # its history is about to be overwritten
-            self._pending.update({(e, slot): self.max_priority for e in range(self.n_envs)})
-            if retired >= 0:
-                self._pending.update({(e, retired % self.cap): 0.0 for e in range(self.n_envs)})
-        self.n += 1
-
-    def _flush(self):
-        """Write the priorities of the slots added since the last sample (the last value per slot)."""
-        if self.tree is not None and self._pending:
-            slots = torch.tensor([e * self.cap + j for e, j in self._pending], device=self.device)
-            self.tree.set(slots, torch.tensor(list(self._pending.values()), dtype=torch.float64, device=self.device))
-            self._pending = {}
-
-    def sample(self, batch_size, history=True):
-        """(slots, batch, importance weights or None); uses torch's global RNG on the device."""
-        self._flush()
-        lo = max(0, self.n - self.cap + T)
-        if self.tree is None:
-            j = torch.randint(lo, self.n, (batch_size,), device=self.device) % self.cap
-            e = torch.randint(self.n_envs, (batch_size,), device=self.device)
-            slots, weights = e * self.cap + j, None
-        else:
-            total = self.tree.total()
-            slots = self.tree.find(torch.rand(batch_size, dtype=torch.float64, device=self.device) * total)
-            n = self.n_envs * (self.n - lo)
-            weights = (n * self.tree.leaves(slots) / total) ** -PER_BETA
-            # RLlib divides by the largest weight a stored slot could get (from the smallest
-            # priority), so a batch of only high-priority slots keeps weights below 1
-            largest = (n * self.tree.min_positive() / total) ** -PER_BETA if self.per_weights == "buffer" \
-                else weights.max()
-            weights = (weights / largest).float()
-        return slots, self.gather(slots, history), weights
-
-    def gather(self, slots, history=True):
-        """The SAC batch (section 5) at these slots; without `history` (Simple, Oracle) only the
-        previous pair is gathered, 2 pairs instead of T + 1 = 31."""
-        e, j = slots // self.cap, slots % self.cap
-        back = T if history else 1
-        d = torch.arange(back, -1, -1, device=self.device)                    # back..0 steps back
-        valid = d <= self.data["k"][e, j, None]                                 # (B, back + 1)
-        pairs = self.data["pair"][e[:, None], (j[:, None] - d) % self.cap]      # (B, back + 1, C)
-        pairs = torch.where(valid[..., None], pairs, 0.0)
-        n_s, p = self.n_s, self.data["morphology"][e, j]
-        action = pairs[:, -1, n_s:]
-        obs = {"state": pairs[:, -1, :n_s], "prev_action": pairs[:, -2, n_s:], "morphology": p}
-        next_obs = {"state": self.data["next_state"][e, j], "prev_action": action, "morphology": p}
-        if history:
-            obs["history"], next_obs["history"] = pairs[:, :T].transpose(1, 2), pairs[:, 1:].transpose(1, 2)
-        return {"obs": obs, "next_obs": next_obs, "action": action,
-                "reward": self.data["reward"][e, j], "done": self.data["terminated"][e, j]}
-
-    def update_priorities(self, slots, td):
-        priority = (td.double() + PER_EPS) ** PER_ALPHA
-        self.tree.set(slots, priority)
-        self.max_priority = max(self.max_priority, float(priority.max()))
-
-    def state_dict(self):
-        self._flush()
-        filled = min(self.n, self.cap)
-        return {"n": self.n, "max_priority": self.max_priority,
-                "data": {k: v[:, :filled].cpu().clone() for k, v in self.data.items()},
-                "tree": None if self.tree is None else self.tree.state_dict()}
-
-    def load_state_dict(self, state):
-        self.n, self.max_priority = state["n"], state["max_priority"]
-        for key, value in state["data"].items():
-            self.data[key][:, :value.shape[1]] = value.to(self.device)
-        if self.tree is not None:
-            self.tree.load_state_dict(state["tree"])
-
-
-# --- Env workers ------------------------------------------------------------------------------
-
-# The process-wide settings, made once by init_process() at the start of a CLI command, a test
-# session or a Ray task; nothing happens at import.
-PROCESS = {"malloc_tuned": False, "env_worker_start": "fork"}
-
-
-def init_process(env_worker_start="fork"):
-    """Tune malloc for the update's temporaries (keep_freed_memory) and say how env workers
-    start: fork is instant; a Ray task (a threaded process) needs "forkserver"."""
-    PROCESS.update(malloc_tuned=keep_freed_memory(), env_worker_start=env_worker_start)
-    if env_worker_start == "forkserver":   # the server imports this file once; each env worker forks from it
-        import multiprocessing
-        multiprocessing.get_context("forkserver").set_forkserver_preload([__name__])
-    return PROCESS
-
-
-def _die_with_parent():
-    """A worker process (env or eval): Ctrl-C or SIGTERM to the process group is the parent's to
-    handle (it checkpoints and closes us); if the parent dies (SIGKILL), Linux kills us with it,
-    at once and silently, instead of our failing on its broken pipe."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    if sys.platform == "linux":
-        import ctypes
-        PR_SET_PDEATHSIG = 1
-        ctypes.CDLL(None).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
-
-
-def _worker_env(env_name, sigma, max_episode_steps, trainer_pid):
-    """Runs in each env worker process, and once in the trainer itself: AsyncVectorEnv builds a
-    dummy env there for its spaces, and the trainer must keep its signals and its own life."""
-    if os.getpid() != trainer_pid:
-        _die_with_parent()
-    return make_env(env_name, sigma, max_episode_steps=max_episode_steps)
-
-
-class Rollout:
-    """n_envs envs stepping in worker processes; tracks each stream's body, k and return.
-    time_limit="terminal" stores a time-limit end as terminal (RLlib's way), else as truncated."""
-
-    def __init__(self, env_name, sigma, n_envs, seed, max_episode_steps=MAX_EPISODE_STEPS, time_limit="bootstrap"):
-        self.limit_is_terminal = check_choice("time_limit", time_limit, SAC_CHOICES["time_limit"]) == "terminal"
-        fns = [functools.partial(_worker_env, env_name, sigma, max_episode_steps, os.getpid())] * n_envs
-        self.envs = gym.vector.AsyncVectorEnv(fns, context=PROCESS["env_worker_start"],
-                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        self.obs, info = self.envs.reset(seed=seed)
-        self.morphology = info["morphology"].astype(np.float32)
-        self.k = np.zeros(n_envs, np.int32)
-        self.ep_return = np.zeros(n_envs)
-
-    def obs_tensors(self, device):
-        obs = dict(self.obs, morphology=self.morphology)
-        return {key: torch.as_tensor(value, device=device) for key, value in obs.items()}
-
-    def step(self, action, replay, work=None):
-        """Step every env with `action` while `work()` runs here; store the transitions and return
-        the finished episodes as (return, forward speed m/s) pairs."""
-        self.envs.step_async(action)
-        if work is not None:
-            work()
-        obs, reward, terminated, truncated, info = self.envs.step_wait()
-        ended = terminated | truncated
-        next_state = obs["state"].copy()
-        if ended.any():
-            next_state[ended] = np.stack([o["state"] for o in info["final_obs"][ended]])
-        done = ended if self.limit_is_terminal else terminated
-        replay.add(self.obs["state"], action, reward, next_state, done, self.morphology, self.k)
-        self.ep_return += reward
-        speed = info["final_info"]["speed"][ended] if ended.any() else []
-        finished = list(zip(self.ep_return[ended].tolist(), np.asarray(speed, float).tolist()))
-        self.ep_return[ended], self.k = 0.0, np.where(ended, 0, self.k + 1).astype(np.int32)
-        self.obs, self.morphology = obs, info["morphology"].astype(np.float32)
-        return finished
-
-    def close(self):
-        self.envs.close()
-
-
-# =============================================================================================
 # 7. Cells and artifacts
 # Owns the cell key, the artifact layout, a cell's training config and the rules of
-# "done": trained with this config, intact, evaluated on which test set and body count. Uses 1-6.
+# "done": trained with this config, intact, evaluated on which test set and body count.
+# Uses sections 1-3 and 5.
 # =============================================================================================
-
-@dataclasses.dataclass(frozen=True)
-class Point:
-    """A grid point (env, arch, sigma): what a table's entry shows, over the cells of its seeds."""
-    env: str
-    arch: str
-    sigma: float
-
-    def seed(self, seed):
-        return Cell(self.env, self.arch, self.sigma, seed)
-
 
 @dataclasses.dataclass(frozen=True)
 class Cell:
@@ -1722,6 +1713,17 @@ class Cell:
         return tuple(c for c in (self.needs, self.source) if c is not None)
 
 
+@dataclasses.dataclass(frozen=True)
+class Point:
+    """A grid point (env, arch, sigma): what a table's entry shows, over the cells of its seeds."""
+    env: str
+    arch: str
+    sigma: float
+
+    def seed(self, seed):
+        return Cell(self.env, self.arch, self.sigma, seed)
+
+
 # --- A cell's training config and its files -------------------------------------------------
 def flag(name):
     """The command-line spelling of a config key, for error messages: env_steps -> --env-steps."""
@@ -1762,8 +1764,11 @@ def _option(help, type=None, choices=None):
 class TrainConfig:
     """Everything that determines a cell's result, validated on construction.
 
-    for_cell() fills it from the profile and the defaults; config.json holds as_dict(). The
-    fields made with _option() are the `train` command's options (generated from them)."""
+    The values are section 1's tables, each written once there (SAC and the networks read them
+    before this class exists): for_cell() merges, later winning, SAC_HPARAMS, the profile
+    (PROFILES), the body (replay, PER, EnvSpec.env_steps), the arch (RMA_*, attention, conv,
+    precision) and the flags. A field that does not apply to the arch stays None and is left out
+    of config.json (as_dict()). The fields made with _option() are the `train` command's options."""
     # the cell and its budget profile
     env: str
     arch: str
@@ -1982,17 +1987,6 @@ def read_curve(path):
                         "the cell with --force, or restore it from git") from None
 
 
-def finish_cell(d, cfg, actor, run, device, threads, **extra):
-    """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done);
-    run: the RunState of section 8."""
-    sha = save_torch_atomic(d / Artifacts.POLICY, {"config": cfg.as_dict(), "actor": actor.state_dict()})
-    write_atomic(d / Artifacts.CONFIG, json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
-    write_atomic(d / Artifacts.CURVE, curve_csv(run.curve))
-    meta = run_meta(cfg, run.code, {"env_steps": run.step, "updates": run.updates, "wall_s": round(run.wall_s, 1),
-                                    "device": device, "threads": threads, "policy_sha256": sha, **extra})
-    write_atomic(d / Artifacts.META, json.dumps(meta, indent=2) + "\n")
-
-
 _WEIGHTS_CELL = {}   # policy sha256 -> the (env, arch, sigma, seed) its config names
 
 
@@ -2027,19 +2021,6 @@ def check_policy_file(d, load=False):
         raise DmapError(f"{d / Artifacts.POLICY} holds the weights of {shown}, not of {here.label}: it was "
                         "copied or moved here; put it back or retrain the cell with --force")
     return meta, state
-
-
-def load_policy(d):
-    """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
-    d = Path(d)
-    for name in (Artifacts.POLICY, Artifacts.META):
-        if not (d / name).exists():
-            raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
-    _, state = check_policy_file(d, load=True)
-    cfg = state["config"]
-    actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
-    actor.load_state_dict(state["actor"])
-    return actor.eval().requires_grad_(False), cfg
 
 
 EVAL_FIELDS = ("returns", "lengths", "distances", "speeds")   # per test body
@@ -2277,6 +2258,30 @@ class Artifacts:
         return "trained" if self.trained(cell, profile) is not None else "missing"
 
 
+def finish_cell(d, cfg, actor, run, device, threads, **extra):
+    """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done);
+    run: the RunState of section 8."""
+    sha = save_torch_atomic(d / Artifacts.POLICY, {"config": cfg.as_dict(), "actor": actor.state_dict()})
+    write_atomic(d / Artifacts.CONFIG, json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
+    write_atomic(d / Artifacts.CURVE, curve_csv(run.curve))
+    meta = run_meta(cfg, run.code, {"env_steps": run.step, "updates": run.updates, "wall_s": round(run.wall_s, 1),
+                                    "device": device, "threads": threads, "policy_sha256": sha, **extra})
+    write_atomic(d / Artifacts.META, json.dumps(meta, indent=2) + "\n")
+
+
+def load_policy(d):
+    """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
+    d = Path(d)
+    for name in (Artifacts.POLICY, Artifacts.META):
+        if not (d / name).exists():
+            raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
+    _, state = check_policy_file(d, load=True)
+    cfg = state["config"]
+    actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
+    actor.load_state_dict(state["actor"])
+    return actor.eval().requires_grad_(False), cfg
+
+
 # =============================================================================================
 # 8. Training
 # Owns `train`: one resumable SAC run or RMA phase 2 that writes one cell, its
@@ -2459,23 +2464,6 @@ def _progress(enabled, length, label):
                              item_show_func=lambda info: info)
 
 
-def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
-    """Train one cell (SAC) into root/<env>/<arch>/sigma<σ>/seed<k>; resumable."""
-    artifacts = Artifacts(root)
-    d = artifacts.dir(cfg.cell)
-    if not force and d.is_dir() and not os.access(d, os.W_OK) and artifacts.status(cfg) == "done":
-        log(f"{d}: already trained with this config, skipped (read-only: no lock needed)")   # a mounted copy
-        return d
-    with artifacts.lock(cfg.cell, log) as d:
-        status = artifacts.retrain(cfg) if force else artifacts.status(cfg)
-        if status == "done":
-            log(f"{d}: already trained with this config, skipped (--force retrains)")
-            return d
-        if ARCH[cfg.arch].phase2:
-            return train_rma(cfg, artifacts, d, status, device, threads, progress, log)
-        return train_sac(cfg, d, status, device, threads, progress, log)
-
-
 def sac_updates(sac, replay, n, batch_size, history, state):
     """n SAC updates on replay samples (PER priorities refreshed), their losses added to
     state.losses (checkpointed with it: a resumed curve row averages all of its updates).
@@ -2595,6 +2583,27 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     return d
 
 
+def _fit_adapter(actor, opt, data, cfg, stop):
+    """rma_epochs passes over every stored step, MSE of adapter(H) onto z(p); the last epoch's
+    mean, or None when a signal arrived (the caller restores the state from before the fit)."""
+    slots = (torch.arange(data.n_envs, device=data.device)[:, None] * data.cap
+             + torch.arange(data.n, device=data.device)).reshape(-1)
+    for _ in range(cfg.rma_epochs):
+        total = 0.0
+        for batch_slots in slots[torch.randperm(len(slots), device=data.device)].split(cfg.rma_batch_size):
+            if stop["signal"] is not None:
+                return None
+            obs = data.gather(batch_slots)["obs"]
+            with torch.no_grad():
+                target = actor.oracle.encoder(obs["morphology"])
+            loss = F.mse_loss(actor.adapter(obs["history"]), target)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(batch_slots)
+    return total / len(slots)
+
+
 def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
     """RMA phase 2 (paper: "The morphology encoding can be regressed from experience"): regress a
     TCN adapter onto the frozen Oracle's z(p), on histories
@@ -2645,25 +2654,21 @@ def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
     return d
 
 
-def _fit_adapter(actor, opt, data, cfg, stop):
-    """rma_epochs passes over every stored step, MSE of adapter(H) onto z(p); the last epoch's
-    mean, or None when a signal arrived (the caller restores the state from before the fit)."""
-    slots = (torch.arange(data.n_envs, device=data.device)[:, None] * data.cap
-             + torch.arange(data.n, device=data.device)).reshape(-1)
-    for _ in range(cfg.rma_epochs):
-        total = 0.0
-        for batch_slots in slots[torch.randperm(len(slots), device=data.device)].split(cfg.rma_batch_size):
-            if stop["signal"] is not None:
-                return None
-            obs = data.gather(batch_slots)["obs"]
-            with torch.no_grad():
-                target = actor.oracle.encoder(obs["morphology"])
-            loss = F.mse_loss(actor.adapter(obs["history"]), target)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            total += loss.item() * len(batch_slots)
-    return total / len(slots)
+def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
+    """Train one cell (SAC) into root/<env>/<arch>/sigma<σ>/seed<k>; resumable."""
+    artifacts = Artifacts(root)
+    d = artifacts.dir(cfg.cell)
+    if not force and d.is_dir() and not os.access(d, os.W_OK) and artifacts.status(cfg) == "done":
+        log(f"{d}: already trained with this config, skipped (read-only: no lock needed)")   # a mounted copy
+        return d
+    with artifacts.lock(cfg.cell, log) as d:
+        status = artifacts.retrain(cfg) if force else artifacts.status(cfg)
+        if status == "done":
+            log(f"{d}: already trained with this config, skipped (--force retrains)")
+            return d
+        if ARCH[cfg.arch].phase2:
+            return train_rma(cfg, artifacts, d, status, device, threads, progress, log)
+        return train_sac(cfg, d, status, device, threads, progress, log)
 
 
 # =============================================================================================
@@ -2793,6 +2798,50 @@ def _eval_chunk(args):
     return evaluate_bodies(actor, env_name, bodies, indices, ablate)
 
 
+@contextlib.contextmanager
+def _stopped_by_signals(what):
+    """SIGINT/SIGTERM raise Interrupted at once (nothing to checkpoint: written files are kept)."""
+    def handler(signum, frame):
+        raise Interrupted(f"{what}: stopped by signal {signum}; what was written is kept, rerun the same "
+                          "command to do the rest", signum)
+    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def _process_pool(jobs, initializer=None):
+    """Forked workers (instant start, as torch's DataLoader does): the parent has only run torch
+    single-threaded, so no thread pool is copied half-way."""
+    import concurrent.futures
+    import multiprocessing
+    return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"),
+                                                  initializer=initializer)
+
+
+def _imap_chunks(fn, chunks, jobs):
+    """fn over the chunks, in order, as each result comes, in `jobs` eval workers; a stop kills
+    the workers (their chunks are thrown away: an eval file is written whole or not at all)."""
+    if jobs == 1 or len(chunks) == 1:
+        yield from map(fn, chunks)
+        return
+    pool = _process_pool(min(jobs, len(chunks)), initializer=_die_with_parent)
+    try:
+        yield from pool.map(fn, chunks)
+    except BaseException:
+        for p in list(pool._processes.values()):
+            p.kill()
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
+
+
+def _map_chunks(fn, chunks, jobs):
+    return list(_imap_chunks(fn, chunks, jobs))
+
+
 def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bodies=TESTSET_SIZE, log=print,
                   testset="ours"):
     """Zero-shot eval of a trained cell on the fixed test sets -> eval_sigma<σ>.json;
@@ -2832,50 +2881,6 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
             f"over {len(returns)} bodies")
         written.append(path)
     return written
-
-
-def _process_pool(jobs, initializer=None):
-    """Forked workers (instant start, as torch's DataLoader does): the parent has only run torch
-    single-threaded, so no thread pool is copied half-way."""
-    import concurrent.futures
-    import multiprocessing
-    return concurrent.futures.ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"),
-                                                  initializer=initializer)
-
-
-@contextlib.contextmanager
-def _stopped_by_signals(what):
-    """SIGINT/SIGTERM raise Interrupted at once (nothing to checkpoint: written files are kept)."""
-    def handler(signum, frame):
-        raise Interrupted(f"{what}: stopped by signal {signum}; what was written is kept, rerun the same "
-                          "command to do the rest", signum)
-    old = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
-def _imap_chunks(fn, chunks, jobs):
-    """fn over the chunks, in order, as each result comes, in `jobs` eval workers; a stop kills
-    the workers (their chunks are thrown away: an eval file is written whole or not at all)."""
-    if jobs == 1 or len(chunks) == 1:
-        yield from map(fn, chunks)
-        return
-    pool = _process_pool(min(jobs, len(chunks)), initializer=_die_with_parent)
-    try:
-        yield from pool.map(fn, chunks)
-    except BaseException:
-        for p in list(pool._processes.values()):
-            p.kill()
-        pool.shutdown(wait=False, cancel_futures=True)
-        raise
-    pool.shutdown()
-
-
-def _map_chunks(fn, chunks, jobs):
-    return list(_imap_chunks(fn, chunks, jobs))
 
 
 def mean_sem(per_seed):
@@ -2937,6 +2942,9 @@ def verify_integrity(root):
             if match.group(2) is None:
                 passed.append((cell, test_sigma, testset, path))
     return list(problems), passed
+
+
+P_BOLD = 1e-3   # a paired t-test's p below which a difference counts: the paper's bold
 
 
 def _reevaluate(args):
@@ -3244,10 +3252,147 @@ def run_grid(artifacts, cells, profile, n_bodies, jobs, train_missing, log=print
 
 
 # =============================================================================================
-# 11. Tables
+# 11. The authors' release
+# Owns the import of the authors' test bodies and per-body returns (amathislab/dmap), and
+# reading them back for the tables. Uses sections 1-3.
+# =============================================================================================
+
+# amathislab/dmap (MIT) ships each test body as an MJCF, pybullet_m/xmls/<env>/
+# test_sigma_between_0_0<k>/<env>_perturbed_<i>.xml, built from the same stock MJCF as ours, and
+# the return of every test body under data/<env>/performance/<name>.json, keyed by test set, in
+# body order i. `import-paper` reads a checkout of it into artifacts/ (facts only, no code).
+AUTHORS_REPO = "amathislab/dmap"
+PAPER_RETURNS = ROOT / "artifacts" / "paper" / "returns.json"
+# Their file names' arch token -> ours (the names put env and arch in either order).
+AUTHORS_ARCHS = {arch.replace("-", "_"): arch for arch in ARCH}
+AUTHORS_FILE = re.compile(rf"(?:({'|'.join(ENV_NAMES)})_)?({'|'.join(AUTHORS_ARCHS)})(?:_({'|'.join(ENV_NAMES)}))?"
+                          r"_sigma_0(\d)_seed_(\d+)\.json")
+
+
+def authors_folder(test_sigma):
+    return f"test_sigma_between_0_0{round(test_sigma * 10)}"
+
+
+def _segment_length(geom):
+    """What a length parameter scales: a capsule's fromto span, or (HalfCheetah) its half-length."""
+    if geom.get("fromto") is not None:
+        v = _vec(geom.get("fromto"))
+        return float(np.linalg.norm(v[3:] - v[:3]))
+    return float(_vec(geom.get("size"))[1])
+
+
+def authors_body(env_name, xml_text):
+    """(p in its EnvSpec.morphology order, the largest spread within one parameter) of one authors' body:
+    each parameter's ratio to the stock geom, minus 1 (radius for thickness, segment length for
+    length), averaged over the geoms it drives; the spread says they agree."""
+    ours = {g.get("name"): g for g in ET.fromstring(xml_text).iter("geom")}
+    stock = {g.get("name"): g for g in _stock_tree(env_name).getroot().iter("geom")}
+    p, spread = [], 0.0
+    for _, kind, names in ENV[env_name].morphology:
+        measure = (lambda g: _vec(g.get("size"))[0]) if kind == "thickness" else _segment_length
+        values = [measure(ours[n]) / measure(stock[n]) - 1.0 for n in names]
+        p.append(float(np.mean(values)))
+        spread = max(spread, max(values) - min(values))
+    return np.array(p), spread
+
+
+def _canonical_sha256(data):
+    return hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def import_authors(repo_dir, commit, log=print):
+    """Their 4 x 4 test sets into artifacts/testsets/paper/ and their per-body returns into
+    PAPER_RETURNS, each with its provenance (repository, commit, path) and checksum."""
+    repo_dir = Path(repo_dir)
+    for env_name in ENV_NAMES:
+        for sigma in SIGMAS_TEST:
+            folder = Path("pybullet_m/xmls") / env_name / authors_folder(sigma)
+            read = [authors_body(env_name, (repo_dir / folder / f"{env_name}_perturbed_{i}.xml").read_text())
+                    for i in range(TESTSET_SIZE)]
+            spread = max(s for _, s in read)
+            if spread > 1e-9:
+                raise DmapError(f"{folder}: the geoms of one parameter disagree by {spread:.2g}")
+            bodies = (np.round(np.array([p for p, _ in read]), 6) + 0.0).tolist()   # + 0.0: no -0.0
+            write_atomic(testset_path(env_name, sigma, "paper"), testset_text(env_name, sigma, bodies, {
+                "source": {"repository": AUTHORS_REPO, "commit": commit, "path": str(folder)}}))
+            log(f"{testset_path(env_name, sigma, 'paper').relative_to(ROOT)}: {len(bodies)} bodies")
+    envs, seeds = {}, {}
+    for env_name in ENV_NAMES:
+        folder = repo_dir / "data" / env_name / "performance"
+        for path in sorted(folder.glob("*.json")):
+            match = AUTHORS_FILE.fullmatch(path.name)
+            if match is None or env_name not in match.group(1, 3):
+                raise DmapError(f"{path}: not a performance file of {env_name}")
+            arch, train, seed = AUTHORS_ARCHS[match[2]], f"0.{match[4]}", int(match[5])
+            (run,) = json.loads(path.read_text()).values()   # one run per file
+            cell = envs.setdefault(env_name, {}).setdefault(arch, {}).setdefault(train, {})
+            for test_sigma in SIGMAS_TEST:
+                returns = run["results"][authors_folder(test_sigma)]
+                cell.setdefault(str(test_sigma), {})[seed] = np.round(returns, 3).tolist()
+    for env_name, archs in envs.items():   # seeds in ascending order, listed (Ant Oracle 0.5 has no seed 2)
+        for arch, trains in archs.items():
+            for train, tests in trains.items():
+                seeds.setdefault(env_name, {}).setdefault(arch, {})[train] = ids = sorted(tests["0.1"])
+                for test, by_seed in tests.items():
+                    tests[test] = [by_seed[k] for k in ids]
+    data = {"source": {"repository": AUTHORS_REPO, "commit": commit, "path": "data/<env>/performance"},
+            "seeds": seeds, "envs": envs}
+    write_atomic(PAPER_RETURNS, json.dumps(data | {"sha256": _canonical_sha256(data)}, separators=(",", ":")) + "\n")
+    log(f"{PAPER_RETURNS.relative_to(ROOT)}: {sum(len(t) for a in envs.values() for t in a.values())} "
+        f"(env, arch, train σ) cells of per-body returns")
+
+
+@functools.cache
+def paper_returns():
+    """{(env, arch, train sigma, test sigma): {seed: per-body returns}} of the authors' release,
+    checked against its checksum."""
+    try:
+        data = json.loads(PAPER_RETURNS.read_text())
+        ok = data.pop("sha256") == _canonical_sha256(data)
+    except (OSError, ValueError, KeyError) as e:
+        raise DmapError(f"{PAPER_RETURNS} is missing or corrupt ({e}): restore it with "
+                        "`git checkout -- artifacts/paper`") from None
+    if not ok:
+        raise DmapError(f"{PAPER_RETURNS} fails its checksum: restore it with `git checkout -- artifacts/paper`")
+    return {(e, a, float(train), float(test)): dict(zip(data["seeds"][e][a][train], map(np.asarray, runs)))
+            for e, archs in data["envs"].items() for a, trains in archs.items()
+            for train, tests in trains.items() for test, runs in tests.items()}
+
+
+def body_geometry(xml_text):
+    """{link: (centre of mass relative to the torso's, mass, sorted shape sizes)} of a body's links
+    with mass as
+    PyBullet loads it: what two constructions of one body must share. (Shapes are read from the
+    visual data, which the MJCF importer builds from the same geoms: getCollisionShapeData
+    crashes on these links in pybullet 3.2.7.)"""
+    import pybullet as pb
+    client = pb.connect(pb.DIRECT)
+    try:
+        with _mjcf_file(xml_text) as path:
+            ids = pb.loadMJCF(path, physicsClientId=client)
+        links = {}
+        for body in ids:
+            shapes = pb.getVisualShapeData(body, physicsClientId=client)
+            parts = [(-1, pb.getBodyInfo(body, physicsClientId=client)[0].decode(),
+                      pb.getBasePositionAndOrientation(body, physicsClientId=client)[0])]
+            parts += [(j, pb.getJointInfo(body, j, physicsClientId=client)[12].decode(),
+                       pb.getLinkState(body, j, physicsClientId=client)[0])
+                      for j in range(pb.getNumJoints(body, physicsClientId=client))]
+            for j, name, com in parts:
+                mass = pb.getDynamicsInfo(body, j, physicsClientId=client)[0]
+                if mass > 0:   # the massless joint links of the importer carry no geometry
+                    links[name] = (np.array(com), mass, sorted(tuple(np.round(v[3], 6)) for v in shapes if v[1] == j))
+    finally:
+        pb.disconnect(client)
+    torso = links["torso"][0]
+    return {name: (com - torso, mass, dims) for name, (com, mass, dims) in links.items()}
+
+
+# =============================================================================================
+# 12. Tables
 # Owns the paper's values (its means ± SEM and bold marks, as data), every table of the paper as
 # Markdown, LaTeX and CSV, a cell without results shown missing, never invented; and
-# reproduce_grid, a grid filled then tabled (its report). Uses 1-10 and the authors' release (14).
+# reproduce_grid, a grid filled then tabled (its report). Uses sections 1-11.
 # =============================================================================================
 
 # --- The paper's values: its tables' means ± SEM and its bold marks, as data -------------------
@@ -3349,7 +3494,6 @@ def paper_results():
     return out
 
 
-P_BOLD = 1e-3
 PAIRED_TEST_LINE = "Paired t-test over the test bodies, on per-body means over the seeds both arms have:"
 MISSING = "—"
 STANDING_SPEED, STANDING_MARK = 0.1, "†"   # median test-body speed (m/s) below which a cell stands
@@ -3372,6 +3516,15 @@ TABLES = tuple(PAIR_TABLES) + tuple(GRID_TABLES)
 FORMATS = ("md", "tex", "csv")
 
 
+def versus_paper(ours, theirs):
+    """(mean per-body difference ours − paper, p of a paired t-test) on the same bodies, each
+    side's returns first averaged over its own seeds."""
+    from scipy.stats import ttest_rel
+    a = np.mean(list(ours.values()), axis=0)
+    b = np.mean(list(theirs.values()), axis=0)[:len(a)]
+    return float(np.mean(a - b)), float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
+
+
 def _cell(results, n_seeds, paper=None, speeds=None, paper_bodies=None):
     """One table cell as numbers: mean ± SEM of the returns over (seed, body) episodes, the median
     test-body speed (m/s), how many of the asked seeds it holds, the paper's (mean, SEM) and, on
@@ -3383,15 +3536,6 @@ def _cell(results, n_seeds, paper=None, speeds=None, paper_bodies=None):
     vs_paper = versus_paper(results, paper_bodies) if results and paper_bodies else None
     return {"mean": mean, "sem": sem, "speed": speed, "seeds": len(results), "of": n_seeds, "paper": paper,
             "vs_paper": vs_paper}
-
-
-def versus_paper(ours, theirs):
-    """(mean per-body difference ours − paper, p of a paired t-test) on the same bodies, each
-    side's returns first averaged over its own seeds."""
-    from scipy.stats import ttest_rel
-    a = np.mean(list(ours.values()), axis=0)
-    b = np.mean(list(theirs.values()), axis=0)[:len(a)]
-    return float(np.mean(a - b)), float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
 
 
 def cell_text(c, fmt="md"):
@@ -3430,6 +3574,26 @@ def _budget_words(profile, envs):
     base = budgets[envs[0]] if len({str(b) for b in budgets.values()}) == 1 else PROFILES[profile]
     own = [f"{ENV[e].label} {words(b)}" for e, b in budgets.items() if b != base]
     return f"{words(base)} gradient updates per cell" + "".join(f"; {o}" for o in own) + f", UTD {base['utd']}"
+
+
+NEAR_PAPER = 0.10   # a cell "near the paper's": its mean within 10 % of the paper's mean
+
+
+def near_paper(rows):
+    """(cells within NEAR_PAPER of the paper's mean, cells that have both a result and a paper value)."""
+    pairs = [(c["mean"], c["paper"][0]) for _, *cells in rows for c, _ in cells
+             if c["mean"] is not None and c["paper"] is not None]
+    return sum(abs(ours - paper) <= NEAR_PAPER * abs(paper) for ours, paper in pairs), len(pairs)
+
+
+def verdict(archs, paper_mark, diff, p, n):
+    """One two-arch comparison against the paper's bold mark: {"paper", "ours": the arch a paired
+    t-test finds better at p < P_BOLD, or None for no difference; "agreement": agree, disagree or
+    untested (no paired cells); "diff", "p", "n"}."""
+    ours = (archs[int(diff > 0)] if p < P_BOLD else None) if n else None
+    agreement = "untested" if not n else "agree" if ours == paper_mark else "disagree"
+    return {"paper": paper_mark, "ours": ours, "agreement": agreement, "diff": diff, "p": p, "n": n,
+            "archs": archs}
 
 
 def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False,
@@ -3489,19 +3653,6 @@ def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET
 
 
 # --- Ours against the paper's verdicts --------------------------------------------------------
-NEAR_PAPER = 0.10   # a cell "near the paper's": its mean within 10 % of the paper's mean
-
-
-def verdict(archs, paper_mark, diff, p, n):
-    """One two-arch comparison against the paper's bold mark: {"paper", "ours": the arch a paired
-    t-test finds better at p < P_BOLD, or None for no difference; "agreement": agree, disagree or
-    untested (no paired cells); "diff", "p", "n"}."""
-    ours = (archs[int(diff > 0)] if p < P_BOLD else None) if n else None
-    agreement = "untested" if not n else "agree" if ours == paper_mark else "disagree"
-    return {"paper": paper_mark, "ours": ours, "agreement": agreement, "diff": diff, "p": p, "n": n,
-            "archs": archs}
-
-
 def verdict_text(v):
     """"Hopper σ = 0.3: paper TCN > DMAP; ours TCN > DMAP (p = 2.3e-09, 3 seeds): agree"."""
     def mark(winner):
@@ -3511,13 +3662,6 @@ def verdict_text(v):
         return f"{ARCH[winner].label} > {ARCH[loser].label}"
     ours = f"ours {mark(v['ours'])} (p = {v['p']:.2g}, {v['n']} seed(s))" if v["n"] else "ours untested (no cells)"
     return f"{ENV[v['env']].label} σ = {v['sigma']}: paper {mark(v['paper'])}; {ours}: {v['agreement']}"
-
-
-def near_paper(rows):
-    """(cells within NEAR_PAPER of the paper's mean, cells that have both a result and a paper value)."""
-    pairs = [(c["mean"], c["paper"][0]) for _, *cells in rows for c, _ in cells
-             if c["mean"] is not None and c["paper"] is not None]
-    return sum(abs(ours - paper) <= NEAR_PAPER * abs(paper) for ours, paper in pairs), len(pairs)
 
 
 def verdict_summary(tables):
@@ -3663,9 +3807,9 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
 
 
 # =============================================================================================
-# 12. Figures
+# 13. Figures
 # Owns the paper's figures (PNG + PDF) from cached cells; the analyses that need new episodes
-# run the trained policies. Uses sections 1-11.
+# run the trained policies. Uses sections 1-12.
 # =============================================================================================
 
 # Each figure reads cached cells only (training happens in `train` / `reproduce --train`); the
@@ -4139,7 +4283,295 @@ FIGURE_FUNCS = {"curves": fig_curves, "intensity": fig_intensity, "normalised": 
 
 
 # =============================================================================================
-# 13. Command line
+# 14. Benchmarks
+# Owns `bench`'s measurements: ratios measured side by side in one run. Uses sections 1-10.
+# =============================================================================================
+
+def bench_env(steps=3000, block=500, n_resets=20):
+    """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
+    lines = []
+    for name in ENV_NAMES:
+        ours, stock = make_env(name, sigma=0.1), gym.make(ENV[name].stock_id)
+        acts = np.random.default_rng(0).uniform(-1, 1, (steps, ours.action_space.shape[0])).astype(np.float32)
+        envs = {"ours": ours, "stock": stock}
+        step_s, reset_s = {k: 0.0 for k in envs}, {k: 0.0 for k in envs}
+        for env in envs.values():
+            with _quiet_stdout():
+                env.reset(seed=0)
+        for start in range(0, steps, block):   # alternate blocks: both see the same machine noise
+            for key, env in envs.items():
+                for a in acts[start:start + block]:
+                    t0 = time.perf_counter()
+                    _, _, term, trunc, _ = env.step(a)
+                    step_s[key] += time.perf_counter() - t0
+                    if term or trunc:
+                        env.reset()
+        for _ in range(n_resets):              # every reset of ours builds a new body
+            for key, env in envs.items():
+                t0 = time.perf_counter()
+                env.reset()
+                reset_s[key] += time.perf_counter() - t0
+        rate = {k: steps / v for k, v in step_s.items()}
+        ms = {k: 1e3 * v / n_resets for k, v in reset_s.items()}
+        lines.append(f"env {name:12s} ours {rate['ours']:7.0f} steps/s  stock {rate['stock']:7.0f} steps/s  "
+                     f"ratio {rate['ours'] / rate['stock']:.2f} (target >= 0.85)  "
+                     f"reset {ms['ours']:.1f} ms (stock {ms['stock']:.1f} ms, target <= 10 ms)")
+        for env in envs.values():
+            env.close()
+    return lines
+
+
+def _timed(fn, min_seconds=1.0, warmup=2):
+    for _ in range(warmup):
+        fn()
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < min_seconds:
+        fn()
+        n += 1
+    return n / (time.perf_counter() - t0)
+
+
+def _interleaved(fns, rounds=9, min_seconds=0.3, warmup=2):
+    """{name: calls/s} of each fn, timed in alternating rounds by this process's CPU time, the
+    median round of each: a drift in the VM's speed, or a process beside it, hits every fn alike."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    rates = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            n, t0 = 0, time.process_time()
+            while time.process_time() - t0 < min_seconds:
+                fn()
+                n += 1
+            rates[name].append(n / (time.process_time() - t0))
+    return {name: float(np.median(r)) for name, r in rates.items()}
+
+
+def matmul_gflops(n=512):
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
+
+
+BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3, "rma": 1.3}   # the bf16 update speed-up over fp32 aimed at
+
+
+def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"), ("ant", "tcn"))):
+    """The fp32 history conv as Conv1d vs banded GEMMs, interleaved, on each path that runs it:
+    the SAC update (batch 256), acting (one sample per env worker), evaluation (EVAL_BATCH bodies)
+    and, for the TCN adapter, RMA phase 2's fit (forward + backward, batch rma_batch_size)."""
+    lines = []
+    for env_name, arch in cases:
+        sacs = {conv: SAC(arch, env_name, conv=conv) for conv in CONVS}
+        sacs["banded"].actor.load_state_dict(sacs["conv1d"].actor.state_dict())
+        batch = random_batch(env_name, SAC_HPARAMS["batch_size"])
+        paths = {"update": {c: functools.partial(sac.update, batch) for c, sac in sacs.items()}}
+        for path, b in (("acting", PROFILES[DEFAULT_PROFILE]["num_envs"]), ("eval", EVAL_BATCH)):
+            obs = random_batch(env_name, b)["obs"]
+            paths[path] = {c: functools.partial(torch.no_grad()(sac.actor), obs) for c, sac in sacs.items()}
+        if arch == "tcn":   # the RMA adapter is this encoder; phase 2 fits it on small batches
+            history = random_batch(env_name, RMA_HPARAMS["rma_batch_size"])["obs"]["history"]
+            paths["rma fit"] = {c: (lambda enc=sac.actor.encoder: enc(history).sum().backward())
+                                for c, sac in sacs.items()}
+        for path, fns in paths.items():
+            r = _interleaved(fns)
+            lines.append(f"conv fp32 {env_name:7s} {arch:4s} {path:7s}: conv1d {r['conv1d']:8.1f}/s, banded "
+                         f"{r['banded']:8.1f}/s = {r['banded'] / r['conv1d']:.2f}x")
+        lines.append(f"conv fp32 {env_name:7s} {arch:4s}: this CPU's rule picks {default_conv(arch)} "
+                     f"(banded where native bf16 is missing, for {', '.join(a for a in ARCH if ARCH[a].banded)})")
+    return lines
+
+
+def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
+    """(updates/s, page faults per update) of n SAC updates in a new process."""
+    code = ("import json, resource, time, torch, dmap; dmap.init_process(); torch.set_num_threads(1); "
+            f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}); s.update(b); "
+            "f, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter(); "
+            f"[s.update(b) for _ in range({n})]; "
+            f"print(json.dumps([{n} / (time.perf_counter() - t), "
+            f"(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f) / {n}]))")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                         env={**os.environ, "DMAP_MALLOC_DEFAULTS": "1" if malloc_defaults else "0"}).stdout
+    return json.loads(out.splitlines()[-1])
+
+
+def bench_allocator(env_name, arch):
+    """The same update in two fresh processes: glibc's malloc defaults vs keep_freed_memory()."""
+    (r0, f0), (r1, f1) = (update_in_fresh_process(env_name, arch, d) for d in (True, False))
+    return (f"allocator {env_name} {arch}: glibc defaults {r0:.1f} updates/s ({f0:.0f} page faults per update), "
+            f"freed memory kept {r1:.1f} updates/s ({f1:.0f}) -> {r1 / r0:.2f}x")
+
+
+FLOP_KERNELS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::mkldnn_convolution",
+                "aten::convolution_backward")
+
+
+def kernel_seconds(fn, n=5):
+    """Seconds per call of fn spent inside the kernels that do its FLOPs (matmuls, convs), and
+    the seconds per call of the same (profiled) calls.
+
+    FLOPs / these seconds is the rate the update would reach with no other op at all: the
+    ceiling that removing overhead can approach, set by the kernels themselves."""
+    fn()
+    with _quiet_stdout(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        wall_s = (time.perf_counter() - t0) / n
+    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in FLOP_KERNELS) / n / 1e6, wall_s
+
+
+def bench_joint_controllers(env_name="ant", batch_size=256):
+    """DMAP's N_A controllers as one bmm vs a Python loop of N_A separate MLPs (forward + backward)."""
+    n_s, n_a, _ = ENV[env_name].dims
+    sizes = [n_s + n_a + N_V, 32, 32, 2]
+    grouped, loop = group_mlp(n_a, sizes), nn.ModuleList([mlp(sizes) for _ in range(n_a)])
+    x = torch.randn(n_a, batch_size, sizes[0])
+
+    def run_grouped():
+        grouped(x).sum().backward()
+
+    def run_loop():
+        torch.stack([net(x[j]) for j, net in enumerate(loop)]).sum().backward()
+    g, l = _timed(run_grouped), _timed(run_loop)
+    return (f"joint controllers {env_name} ({n_a} joints, batch {batch_size}): batched {g:.0f}/s, "
+            f"python loop {l:.0f}/s, speed-up {g / l:.1f}x (target >= 3x)")
+
+
+def bench_mlp_bf16(env_name="hopper", batch_size=256):
+    """The Oracle's twin critics and actor MLP, forward + backward, fp32 against bf16 autocast
+    (interleaved): whether bf16 pays beyond the encoders (the bench decides)."""
+    sac, batch = SAC("oracle", env_name), random_batch(env_name, batch_size)
+
+    def critic(bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            q = sac.critic(pick(batch["obs"], sac.critic), batch["action"])
+        q.float().sum().backward()
+
+    def actor(bf16):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            mean, log_std, _ = sac.actor(pick(batch["obs"], sac.actor))
+        (mean.float().sum() + log_std.float().sum()).backward()
+    r = _interleaved({"critic fp32": lambda: critic(False), "critic bf16": lambda: critic(True),
+                      "actor fp32": lambda: actor(False), "actor bf16": lambda: actor(True)})
+    return (f"MLPs {env_name} batch {batch_size}, bf16 autocast vs fp32 (forward + backward, interleaved): "
+            f"twin critics {r['critic bf16'] / r['critic fp32']:.2f}x, Oracle actor {r['actor bf16'] / r['actor fp32']:.2f}x; "
+            "they stay fp32 (bf16 pays off on the encoders' thousands of rows, not on these 256-row MLPs, "
+            "and a bf16 Q keeps 8 significant bits: steps of 1 at Q ~ 200, more than a typical TD error)")
+
+
+def bench_update(envs=("ant", "hopper"), batch_size=256):
+    """Updates/s, FLOPs per update and achieved GFLOP/s per arch, beside plain matmul GFLOP/s."""
+    from torch.utils.flop_counter import FlopCounterMode
+    peak = matmul_gflops()
+    lines = [f"matmul 512x512 fp32, {torch.get_num_threads()} thread(s): {peak:.1f} GFLOP/s"]
+    for env_name in envs:
+        batch = random_batch(env_name, batch_size)
+        for arch in ARCH_NETS:
+            sac = SAC(arch, env_name)
+            with FlopCounterMode(display=False) as counter:
+                sac.update(batch)
+            flops = counter.get_total_flops()
+            rate = _timed(lambda: sac.update(batch))
+            kernel_s, profiled_s = kernel_seconds(lambda: sac.update(batch))
+            lines.append(f"update {env_name:7s} {arch:7s} {rate:7.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
+                         f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%); "
+                         f"{kernel_s / profiled_s:4.0%} of the time in matmul/conv kernels, which run at "
+                         f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
+            if arch in ENCODER_ARCHS and native_bf16():
+                bf16 = SAC(arch, env_name, precision="bf16")
+                r = _interleaved({"fp32": lambda: sac.update(batch), "bf16": lambda: bf16.update(batch)})
+                lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
+                             f"{r['bf16'] / r['fp32']:.2f}x fp32 ({r['fp32']:.1f}/s; interleaved rounds, "
+                             f"medians; target >= {BF16_TARGETS[arch]}x)")
+    lines += bench_conv_fp32() + [bench_joint_controllers(), bench_mlp_bf16()]
+    return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
+
+
+def bench_train(steps=3000, learning_starts=1000):
+    """Whole training runs on hopper: env steps/s of ours (simple, dmap) and of SB3's SAC."""
+    lines, ours = [], {}
+    with tempfile.TemporaryDirectory() as tmp:
+        # hopper samples by priority (the paper's setting); SB3 samples uniformly, hence the extra run
+        runs = [("simple", 1.0, True, "fp32", None), ("simple", 0.1, True, "fp32", None),
+                ("simple", 1.0, False, "fp32", None)] + [
+            ("dmap", utd, True, p, conv) for utd in (1.0, 0.25) for p, conv in
+            (("fp32", "conv1d"), ("fp32", "banded"), ("bf16", "conv1d")) if p == "fp32" or native_bf16()]
+        for run in runs:
+            arch, utd, prioritized, precision, conv = run
+            cfg = TrainConfig.for_cell(Cell("hopper", arch, 0.1, 0), "quick", env_steps=steps,
+                                       learning_starts=learning_starts, utd=utd, prioritized=prioritized,
+                                       log_every=steps, checkpoint_every=10 * steps, precision=precision, conv=conv)
+            d = train(cfg, Path(tmp) / "-".join(map(str, run)), device="cpu", threads=1, progress=False,
+                      log=lambda *_: None)
+            ours[run] = rate = steps / json.loads((d / Artifacts.META).read_text())["wall_s"]
+            target = {"bf16": 1.8, "banded": 1.25}.get("bf16" if precision == "bf16" else conv)
+            versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32', 'conv1d']:.2f}x the fp32 Conv1d "
+                      f"(target >= {target}x)" if target else "")
+            lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {precision} {conv or '':6s} {rate:6.0f} env "
+                         f"steps/s ({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
+                         f"{cfg.num_envs} env workers, updates from step {learning_starts}){versus}")
+    try:
+        from stable_baselines3 import SAC as SB3SAC
+    except ImportError:
+        return lines + ["stable-baselines3 is not installed (pip install stable-baselines3): no SB3 comparison"]
+    for utd in (1.0, 0.1):
+        model = SB3SAC("MlpPolicy", gym.make(ENV["hopper"].gym_id, sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
+                       buffer_size=ENV["hopper"].replay_size, learning_starts=learning_starts,
+                       batch_size=SAC_HPARAMS["batch_size"], tau=SAC_HPARAMS["tau"], gamma=SAC_HPARAMS["gamma"],
+                       train_freq=round(1 / utd), gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
+                       seed=0, device="cpu")
+        t0 = time.perf_counter()
+        with _quiet_stdout():
+            model.learn(total_timesteps=steps)
+        rate = steps / (time.perf_counter() - t0)
+        versus = f"ours/SB3 = {ours['simple', utd, True, 'fp32', None] / rate:.2f}x"
+        if utd == 1.0:
+            versus += (f" (aim >= 1.5x), with uniform replay like SB3's "
+                       f"{ours['simple', utd, False, 'fp32', None] / rate:.2f}x")
+        lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
+    # At UTD 1 the update is most of a step, so its ratio roughly bounds the whole run's ratio.
+    sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
+    sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
+    ours_rate = _timed(lambda: sac.update(batch))
+    lines.append(f"update alone, hopper simple: ours SAC.update {ours_rate:.0f}/s (ready batch), SB3 train() "
+                 f"{sb3_rate:.0f}/s (with its uniform sampling) -> {ours_rate / sb3_rate:.2f}x")
+    return lines
+
+
+def bench_eval(env_name="half_cheetah", n_bodies=100, steps=1000):
+    """100 bodies x 1000 steps: the batched evaluator vs one body at a time (B = 1 policy calls).
+
+    Half Cheetah never terminates early, so both do exactly n_bodies x steps env steps."""
+    torch.manual_seed(0)
+    actor = build_nets("dmap", env_name)[0].eval().requires_grad_(False)
+    bodies = load_testset(env_name, 0.3)[0][:n_bodies]
+    t0 = time.perf_counter()
+    for chunk in body_chunks(n_bodies):
+        evaluate_bodies(actor, env_name, bodies[chunk], range(n_bodies)[chunk], max_episode_steps=steps)
+    batched = n_bodies * steps / (time.perf_counter() - t0)
+    t0 = time.perf_counter()
+    for i in range(n_bodies):
+        evaluate_bodies(actor, env_name, bodies[i:i + 1], [i], batch=1, max_episode_steps=steps)
+    single = n_bodies * steps / (time.perf_counter() - t0)
+    return [f"eval {env_name} dmap, {n_bodies} bodies x {steps} steps, one process: batched {batched:.0f} env "
+            f"steps/s, one body at a time {single:.0f} env steps/s, ratio {batched / single:.2f}x (target >= 1.5x)"]
+
+
+def bench_grid_jobs(root):
+    """reproduce --train on the tiny smoke grid with --jobs 1 and --jobs 2 (wall clock)."""
+    cells = [("hopper", a, 0.3, k) for a in ("simple", "oracle") for k in (0, 1)]
+    wall = {}
+    for jobs in (1, 2):
+        t0 = time.perf_counter()
+        run_grid(Artifacts(Path(root) / f"jobs{jobs}"), cells, "smoke", 3, jobs, True, log=lambda *_: None)
+        wall[jobs] = time.perf_counter() - t0
+    return [f"reproduce --train tiny smoke grid ({len(cells)} cells, 3 test bodies): --jobs 1 {wall[1]:.1f} s, "
+            f"--jobs 2 {wall[2]:.1f} s, speed-up {wall[1] / wall[2]:.2f}x (target >= 1.7x)"]
+
+
+# =============================================================================================
+# 15. Command line
 # Owns the click commands; each one validates its input, then calls the sections above.
 # =============================================================================================
 
@@ -4542,428 +4974,6 @@ def describe(env_name):
                    f"reads {', '.join(actor.inputs)}; twin critic {n_params(critic):7d} params, "
                    f"reads {', '.join(critic.inputs)} + action")
     click.echo("dmap-ne: the dmap actor with every encoding e_j set to zero (no extra parameters)")
-
-
-# =============================================================================================
-# 14. Appendix: the authors' release and the benchmarks
-# Owns the import of the authors' test bodies and per-body returns, and the `bench` measurements:
-# ratios measured side by side in one run. Uses every section above.
-# =============================================================================================
-
-# --- The authors' release: their test bodies and per-body returns ------------------------------
-# amathislab/dmap (MIT) ships each test body as an MJCF, pybullet_m/xmls/<env>/
-# test_sigma_between_0_0<k>/<env>_perturbed_<i>.xml, built from the same stock MJCF as ours, and
-# the return of every test body under data/<env>/performance/<name>.json, keyed by test set, in
-# body order i. `import-paper` reads a checkout of it into artifacts/ (facts only, no code).
-AUTHORS_REPO = "amathislab/dmap"
-PAPER_RETURNS = ROOT / "artifacts" / "paper" / "returns.json"
-# Their file names' arch token -> ours (the names put env and arch in either order).
-AUTHORS_ARCHS = {arch.replace("-", "_"): arch for arch in ARCH}
-AUTHORS_FILE = re.compile(rf"(?:({'|'.join(ENV_NAMES)})_)?({'|'.join(AUTHORS_ARCHS)})(?:_({'|'.join(ENV_NAMES)}))?"
-                          r"_sigma_0(\d)_seed_(\d+)\.json")
-
-
-def authors_folder(test_sigma):
-    return f"test_sigma_between_0_0{round(test_sigma * 10)}"
-
-
-def _segment_length(geom):
-    """What a length parameter scales: a capsule's fromto span, or (HalfCheetah) its half-length."""
-    if geom.get("fromto") is not None:
-        v = _vec(geom.get("fromto"))
-        return float(np.linalg.norm(v[3:] - v[:3]))
-    return float(_vec(geom.get("size"))[1])
-
-
-def authors_body(env_name, xml_text):
-    """(p in its EnvSpec.morphology order, the largest spread within one parameter) of one authors' body:
-    each parameter's ratio to the stock geom, minus 1 (radius for thickness, segment length for
-    length), averaged over the geoms it drives; the spread says they agree."""
-    ours = {g.get("name"): g for g in ET.fromstring(xml_text).iter("geom")}
-    stock = {g.get("name"): g for g in _stock_tree(env_name).getroot().iter("geom")}
-    p, spread = [], 0.0
-    for _, kind, names in ENV[env_name].morphology:
-        measure = (lambda g: _vec(g.get("size"))[0]) if kind == "thickness" else _segment_length
-        values = [measure(ours[n]) / measure(stock[n]) - 1.0 for n in names]
-        p.append(float(np.mean(values)))
-        spread = max(spread, max(values) - min(values))
-    return np.array(p), spread
-
-
-def import_authors(repo_dir, commit, log=print):
-    """Their 4 x 4 test sets into artifacts/testsets/paper/ and their per-body returns into
-    PAPER_RETURNS, each with its provenance (repository, commit, path) and checksum."""
-    repo_dir = Path(repo_dir)
-    for env_name in ENV_NAMES:
-        for sigma in SIGMAS_TEST:
-            folder = Path("pybullet_m/xmls") / env_name / authors_folder(sigma)
-            read = [authors_body(env_name, (repo_dir / folder / f"{env_name}_perturbed_{i}.xml").read_text())
-                    for i in range(TESTSET_SIZE)]
-            spread = max(s for _, s in read)
-            if spread > 1e-9:
-                raise DmapError(f"{folder}: the geoms of one parameter disagree by {spread:.2g}")
-            bodies = (np.round(np.array([p for p, _ in read]), 6) + 0.0).tolist()   # + 0.0: no -0.0
-            write_atomic(testset_path(env_name, sigma, "paper"), testset_text(env_name, sigma, bodies, {
-                "source": {"repository": AUTHORS_REPO, "commit": commit, "path": str(folder)}}))
-            log(f"{testset_path(env_name, sigma, 'paper').relative_to(ROOT)}: {len(bodies)} bodies")
-    envs, seeds = {}, {}
-    for env_name in ENV_NAMES:
-        folder = repo_dir / "data" / env_name / "performance"
-        for path in sorted(folder.glob("*.json")):
-            match = AUTHORS_FILE.fullmatch(path.name)
-            if match is None or env_name not in match.group(1, 3):
-                raise DmapError(f"{path}: not a performance file of {env_name}")
-            arch, train, seed = AUTHORS_ARCHS[match[2]], f"0.{match[4]}", int(match[5])
-            (run,) = json.loads(path.read_text()).values()   # one run per file
-            cell = envs.setdefault(env_name, {}).setdefault(arch, {}).setdefault(train, {})
-            for test_sigma in SIGMAS_TEST:
-                returns = run["results"][authors_folder(test_sigma)]
-                cell.setdefault(str(test_sigma), {})[seed] = np.round(returns, 3).tolist()
-    for env_name, archs in envs.items():   # seeds in ascending order, listed (Ant Oracle 0.5 has no seed 2)
-        for arch, trains in archs.items():
-            for train, tests in trains.items():
-                seeds.setdefault(env_name, {}).setdefault(arch, {})[train] = ids = sorted(tests["0.1"])
-                for test, by_seed in tests.items():
-                    tests[test] = [by_seed[k] for k in ids]
-    data = {"source": {"repository": AUTHORS_REPO, "commit": commit, "path": "data/<env>/performance"},
-            "seeds": seeds, "envs": envs}
-    write_atomic(PAPER_RETURNS, json.dumps(data | {"sha256": _canonical_sha256(data)}, separators=(",", ":")) + "\n")
-    log(f"{PAPER_RETURNS.relative_to(ROOT)}: {sum(len(t) for a in envs.values() for t in a.values())} "
-        f"(env, arch, train σ) cells of per-body returns")
-
-
-def _canonical_sha256(data):
-    return hashlib.sha256(json.dumps(data, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-
-
-@functools.cache
-def paper_returns():
-    """{(env, arch, train sigma, test sigma): {seed: per-body returns}} of the authors' release,
-    checked against its checksum."""
-    try:
-        data = json.loads(PAPER_RETURNS.read_text())
-        ok = data.pop("sha256") == _canonical_sha256(data)
-    except (OSError, ValueError, KeyError) as e:
-        raise DmapError(f"{PAPER_RETURNS} is missing or corrupt ({e}): restore it with "
-                        "`git checkout -- artifacts/paper`") from None
-    if not ok:
-        raise DmapError(f"{PAPER_RETURNS} fails its checksum: restore it with `git checkout -- artifacts/paper`")
-    return {(e, a, float(train), float(test)): dict(zip(data["seeds"][e][a][train], map(np.asarray, runs)))
-            for e, archs in data["envs"].items() for a, trains in archs.items()
-            for train, tests in trains.items() for test, runs in tests.items()}
-
-
-def body_geometry(xml_text):
-    """{link: (centre of mass relative to the torso's, mass, sorted shape sizes)} of a body's links
-    with mass as
-    PyBullet loads it: what two constructions of one body must share. (Shapes are read from the
-    visual data, which the MJCF importer builds from the same geoms: getCollisionShapeData
-    crashes on these links in pybullet 3.2.7.)"""
-    import pybullet as pb
-    client = pb.connect(pb.DIRECT)
-    try:
-        with _mjcf_file(xml_text) as path:
-            ids = pb.loadMJCF(path, physicsClientId=client)
-        links = {}
-        for body in ids:
-            shapes = pb.getVisualShapeData(body, physicsClientId=client)
-            parts = [(-1, pb.getBodyInfo(body, physicsClientId=client)[0].decode(),
-                      pb.getBasePositionAndOrientation(body, physicsClientId=client)[0])]
-            parts += [(j, pb.getJointInfo(body, j, physicsClientId=client)[12].decode(),
-                       pb.getLinkState(body, j, physicsClientId=client)[0])
-                      for j in range(pb.getNumJoints(body, physicsClientId=client))]
-            for j, name, com in parts:
-                mass = pb.getDynamicsInfo(body, j, physicsClientId=client)[0]
-                if mass > 0:   # the massless joint links of the importer carry no geometry
-                    links[name] = (np.array(com), mass, sorted(tuple(np.round(v[3], 6)) for v in shapes if v[1] == j))
-    finally:
-        pb.disconnect(client)
-    torso = links["torso"][0]
-    return {name: (com - torso, mass, dims) for name, (com, mass, dims) in links.items()}
-
-
-# --- Benchmarks (python dmap.py bench): ratios measured side by side in one run ---------------
-def bench_env(steps=3000, block=500, n_resets=20):
-    """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
-    lines = []
-    for name in ENV_NAMES:
-        ours, stock = make_env(name, sigma=0.1), gym.make(ENV[name].stock_id)
-        acts = np.random.default_rng(0).uniform(-1, 1, (steps, ours.action_space.shape[0])).astype(np.float32)
-        envs = {"ours": ours, "stock": stock}
-        step_s, reset_s = {k: 0.0 for k in envs}, {k: 0.0 for k in envs}
-        for env in envs.values():
-            with _quiet_stdout():
-                env.reset(seed=0)
-        for start in range(0, steps, block):   # alternate blocks: both see the same machine noise
-            for key, env in envs.items():
-                for a in acts[start:start + block]:
-                    t0 = time.perf_counter()
-                    _, _, term, trunc, _ = env.step(a)
-                    step_s[key] += time.perf_counter() - t0
-                    if term or trunc:
-                        env.reset()
-        for _ in range(n_resets):              # every reset of ours builds a new body
-            for key, env in envs.items():
-                t0 = time.perf_counter()
-                env.reset()
-                reset_s[key] += time.perf_counter() - t0
-        rate = {k: steps / v for k, v in step_s.items()}
-        ms = {k: 1e3 * v / n_resets for k, v in reset_s.items()}
-        lines.append(f"env {name:12s} ours {rate['ours']:7.0f} steps/s  stock {rate['stock']:7.0f} steps/s  "
-                     f"ratio {rate['ours'] / rate['stock']:.2f} (target >= 0.85)  "
-                     f"reset {ms['ours']:.1f} ms (stock {ms['stock']:.1f} ms, target <= 10 ms)")
-        for env in envs.values():
-            env.close()
-    return lines
-
-
-def _timed(fn, min_seconds=1.0, warmup=2):
-    for _ in range(warmup):
-        fn()
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < min_seconds:
-        fn()
-        n += 1
-    return n / (time.perf_counter() - t0)
-
-
-def _interleaved(fns, rounds=9, min_seconds=0.3, warmup=2):
-    """{name: calls/s} of each fn, timed in alternating rounds by this process's CPU time, the
-    median round of each: a drift in the VM's speed, or a process beside it, hits every fn alike."""
-    for fn in fns.values():
-        for _ in range(warmup):
-            fn()
-    rates = {name: [] for name in fns}
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            n, t0 = 0, time.process_time()
-            while time.process_time() - t0 < min_seconds:
-                fn()
-                n += 1
-            rates[name].append(n / (time.process_time() - t0))
-    return {name: float(np.median(r)) for name, r in rates.items()}
-
-
-def matmul_gflops(n=512):
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
-
-
-BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3, "rma": 1.3}   # the bf16 update speed-up over fp32 aimed at
-
-
-def bench_update(envs=("ant", "hopper"), batch_size=256):
-    """Updates/s, FLOPs per update and achieved GFLOP/s per arch, beside plain matmul GFLOP/s."""
-    from torch.utils.flop_counter import FlopCounterMode
-    peak = matmul_gflops()
-    lines = [f"matmul 512x512 fp32, {torch.get_num_threads()} thread(s): {peak:.1f} GFLOP/s"]
-    for env_name in envs:
-        batch = random_batch(env_name, batch_size)
-        for arch in ARCH_NETS:
-            sac = SAC(arch, env_name)
-            with FlopCounterMode(display=False) as counter:
-                sac.update(batch)
-            flops = counter.get_total_flops()
-            rate = _timed(lambda: sac.update(batch))
-            kernel_s, profiled_s = kernel_seconds(lambda: sac.update(batch))
-            lines.append(f"update {env_name:7s} {arch:7s} {rate:7.1f} updates/s  {flops / 1e9:6.2f} GFLOP/update  "
-                         f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%); "
-                         f"{kernel_s / profiled_s:4.0%} of the time in matmul/conv kernels, which run at "
-                         f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
-            if arch in ENCODER_ARCHS and native_bf16():
-                bf16 = SAC(arch, env_name, precision="bf16")
-                r = _interleaved({"fp32": lambda: sac.update(batch), "bf16": lambda: bf16.update(batch)})
-                lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
-                             f"{r['bf16'] / r['fp32']:.2f}x fp32 ({r['fp32']:.1f}/s; interleaved rounds, "
-                             f"medians; target >= {BF16_TARGETS[arch]}x)")
-    lines += bench_conv_fp32() + [bench_joint_controllers(), bench_mlp_bf16()]
-    return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
-
-
-def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"), ("ant", "tcn"))):
-    """The fp32 history conv as Conv1d vs banded GEMMs, interleaved, on each path that runs it:
-    the SAC update (batch 256), acting (one sample per env worker), evaluation (EVAL_BATCH bodies)
-    and, for the TCN adapter, RMA phase 2's fit (forward + backward, batch rma_batch_size)."""
-    lines = []
-    for env_name, arch in cases:
-        sacs = {conv: SAC(arch, env_name, conv=conv) for conv in CONVS}
-        sacs["banded"].actor.load_state_dict(sacs["conv1d"].actor.state_dict())
-        batch = random_batch(env_name, SAC_HPARAMS["batch_size"])
-        paths = {"update": {c: functools.partial(sac.update, batch) for c, sac in sacs.items()}}
-        for path, b in (("acting", PROFILES[DEFAULT_PROFILE]["num_envs"]), ("eval", EVAL_BATCH)):
-            obs = random_batch(env_name, b)["obs"]
-            paths[path] = {c: functools.partial(torch.no_grad()(sac.actor), obs) for c, sac in sacs.items()}
-        if arch == "tcn":   # the RMA adapter is this encoder; phase 2 fits it on small batches
-            history = random_batch(env_name, RMA_HPARAMS["rma_batch_size"])["obs"]["history"]
-            paths["rma fit"] = {c: (lambda enc=sac.actor.encoder: enc(history).sum().backward())
-                                for c, sac in sacs.items()}
-        for path, fns in paths.items():
-            r = _interleaved(fns)
-            lines.append(f"conv fp32 {env_name:7s} {arch:4s} {path:7s}: conv1d {r['conv1d']:8.1f}/s, banded "
-                         f"{r['banded']:8.1f}/s = {r['banded'] / r['conv1d']:.2f}x")
-        lines.append(f"conv fp32 {env_name:7s} {arch:4s}: this CPU's rule picks {default_conv(arch)} "
-                     f"(banded where native bf16 is missing, for {', '.join(a for a in ARCH if ARCH[a].banded)})")
-    return lines
-
-
-def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
-    """(updates/s, page faults per update) of n SAC updates in a new process."""
-    code = ("import json, resource, time, torch, dmap; dmap.init_process(); torch.set_num_threads(1); "
-            f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}); s.update(b); "
-            "f, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter(); "
-            f"[s.update(b) for _ in range({n})]; "
-            f"print(json.dumps([{n} / (time.perf_counter() - t), "
-            f"(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - f) / {n}]))")
-    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
-                         env={**os.environ, "DMAP_MALLOC_DEFAULTS": "1" if malloc_defaults else "0"}).stdout
-    return json.loads(out.splitlines()[-1])
-
-
-def bench_allocator(env_name, arch):
-    """The same update in two fresh processes: glibc's malloc defaults vs keep_freed_memory()."""
-    (r0, f0), (r1, f1) = (update_in_fresh_process(env_name, arch, d) for d in (True, False))
-    return (f"allocator {env_name} {arch}: glibc defaults {r0:.1f} updates/s ({f0:.0f} page faults per update), "
-            f"freed memory kept {r1:.1f} updates/s ({f1:.0f}) -> {r1 / r0:.2f}x")
-
-
-FLOP_KERNELS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm", "aten::mkldnn_convolution",
-                "aten::convolution_backward")
-
-
-def kernel_seconds(fn, n=5):
-    """Seconds per call of fn spent inside the kernels that do its FLOPs (matmuls, convs), and
-    the seconds per call of the same (profiled) calls.
-
-    FLOPs / these seconds is the rate the update would reach with no other op at all: the
-    ceiling that removing overhead can approach, set by the kernels themselves."""
-    fn()
-    with _quiet_stdout(), torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
-        t0 = time.perf_counter()
-        for _ in range(n):
-            fn()
-        wall_s = (time.perf_counter() - t0) / n
-    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in FLOP_KERNELS) / n / 1e6, wall_s
-
-
-def bench_joint_controllers(env_name="ant", batch_size=256):
-    """DMAP's N_A controllers as one bmm vs a Python loop of N_A separate MLPs (forward + backward)."""
-    n_s, n_a, _ = ENV[env_name].dims
-    sizes = [n_s + n_a + N_V, 32, 32, 2]
-    grouped, loop = group_mlp(n_a, sizes), nn.ModuleList([mlp(sizes) for _ in range(n_a)])
-    x = torch.randn(n_a, batch_size, sizes[0])
-
-    def run_grouped():
-        grouped(x).sum().backward()
-
-    def run_loop():
-        torch.stack([net(x[j]) for j, net in enumerate(loop)]).sum().backward()
-    g, l = _timed(run_grouped), _timed(run_loop)
-    return (f"joint controllers {env_name} ({n_a} joints, batch {batch_size}): batched {g:.0f}/s, "
-            f"python loop {l:.0f}/s, speed-up {g / l:.1f}x (target >= 3x)")
-
-
-def bench_mlp_bf16(env_name="hopper", batch_size=256):
-    """The Oracle's twin critics and actor MLP, forward + backward, fp32 against bf16 autocast
-    (interleaved): whether bf16 pays beyond the encoders (the bench decides)."""
-    sac, batch = SAC("oracle", env_name), random_batch(env_name, batch_size)
-
-    def critic(bf16):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            q = sac.critic(pick(batch["obs"], sac.critic), batch["action"])
-        q.float().sum().backward()
-
-    def actor(bf16):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
-            mean, log_std, _ = sac.actor(pick(batch["obs"], sac.actor))
-        (mean.float().sum() + log_std.float().sum()).backward()
-    r = _interleaved({"critic fp32": lambda: critic(False), "critic bf16": lambda: critic(True),
-                      "actor fp32": lambda: actor(False), "actor bf16": lambda: actor(True)})
-    return (f"MLPs {env_name} batch {batch_size}, bf16 autocast vs fp32 (forward + backward, interleaved): "
-            f"twin critics {r['critic bf16'] / r['critic fp32']:.2f}x, Oracle actor {r['actor bf16'] / r['actor fp32']:.2f}x; "
-            "they stay fp32 (bf16 pays off on the encoders' thousands of rows, not on these 256-row MLPs, "
-            "and a bf16 Q keeps 8 significant bits: steps of 1 at Q ~ 200, more than a typical TD error)")
-
-
-def bench_train(steps=3000, learning_starts=1000):
-    """Whole training runs on hopper: env steps/s of ours (simple, dmap) and of SB3's SAC."""
-    lines, ours = [], {}
-    with tempfile.TemporaryDirectory() as tmp:
-        # hopper samples by priority (the paper's setting); SB3 samples uniformly, hence the extra run
-        runs = [("simple", 1.0, True, "fp32", None), ("simple", 0.1, True, "fp32", None),
-                ("simple", 1.0, False, "fp32", None)] + [
-            ("dmap", utd, True, p, conv) for utd in (1.0, 0.25) for p, conv in
-            (("fp32", "conv1d"), ("fp32", "banded"), ("bf16", "conv1d")) if p == "fp32" or native_bf16()]
-        for run in runs:
-            arch, utd, prioritized, precision, conv = run
-            cfg = TrainConfig.for_cell(Cell("hopper", arch, 0.1, 0), "quick", env_steps=steps,
-                                       learning_starts=learning_starts, utd=utd, prioritized=prioritized,
-                                       log_every=steps, checkpoint_every=10 * steps, precision=precision, conv=conv)
-            d = train(cfg, Path(tmp) / "-".join(map(str, run)), device="cpu", threads=1, progress=False,
-                      log=lambda *_: None)
-            ours[run] = rate = steps / json.loads((d / Artifacts.META).read_text())["wall_s"]
-            target = {"bf16": 1.8, "banded": 1.25}.get("bf16" if precision == "bf16" else conv)
-            versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32', 'conv1d']:.2f}x the fp32 Conv1d "
-                      f"(target >= {target}x)" if target else "")
-            lines.append(f"train hopper ours {arch:6s} UTD {utd:<4} {precision} {conv or '':6s} {rate:6.0f} env "
-                         f"steps/s ({'prioritised' if prioritized else 'uniform'} replay, {steps} steps, "
-                         f"{cfg.num_envs} env workers, updates from step {learning_starts}){versus}")
-    try:
-        from stable_baselines3 import SAC as SB3SAC
-    except ImportError:
-        return lines + ["stable-baselines3 is not installed (pip install stable-baselines3): no SB3 comparison"]
-    for utd in (1.0, 0.1):
-        model = SB3SAC("MlpPolicy", gym.make(ENV["hopper"].gym_id, sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
-                       buffer_size=ENV["hopper"].replay_size, learning_starts=learning_starts,
-                       batch_size=SAC_HPARAMS["batch_size"], tau=SAC_HPARAMS["tau"], gamma=SAC_HPARAMS["gamma"],
-                       train_freq=round(1 / utd), gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
-                       seed=0, device="cpu")
-        t0 = time.perf_counter()
-        with _quiet_stdout():
-            model.learn(total_timesteps=steps)
-        rate = steps / (time.perf_counter() - t0)
-        versus = f"ours/SB3 = {ours['simple', utd, True, 'fp32', None] / rate:.2f}x"
-        if utd == 1.0:
-            versus += (f" (aim >= 1.5x), with uniform replay like SB3's "
-                       f"{ours['simple', utd, False, 'fp32', None] / rate:.2f}x")
-        lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
-    # At UTD 1 the update is most of a step, so its ratio roughly bounds the whole run's ratio.
-    sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
-    sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
-    ours_rate = _timed(lambda: sac.update(batch))
-    lines.append(f"update alone, hopper simple: ours SAC.update {ours_rate:.0f}/s (ready batch), SB3 train() "
-                 f"{sb3_rate:.0f}/s (with its uniform sampling) -> {ours_rate / sb3_rate:.2f}x")
-    return lines
-
-
-def bench_eval(env_name="half_cheetah", n_bodies=100, steps=1000):
-    """100 bodies x 1000 steps: the batched evaluator vs one body at a time (B = 1 policy calls).
-
-    Half Cheetah never terminates early, so both do exactly n_bodies x steps env steps."""
-    torch.manual_seed(0)
-    actor = build_nets("dmap", env_name)[0].eval().requires_grad_(False)
-    bodies = load_testset(env_name, 0.3)[0][:n_bodies]
-    t0 = time.perf_counter()
-    for chunk in body_chunks(n_bodies):
-        evaluate_bodies(actor, env_name, bodies[chunk], range(n_bodies)[chunk], max_episode_steps=steps)
-    batched = n_bodies * steps / (time.perf_counter() - t0)
-    t0 = time.perf_counter()
-    for i in range(n_bodies):
-        evaluate_bodies(actor, env_name, bodies[i:i + 1], [i], batch=1, max_episode_steps=steps)
-    single = n_bodies * steps / (time.perf_counter() - t0)
-    return [f"eval {env_name} dmap, {n_bodies} bodies x {steps} steps, one process: batched {batched:.0f} env "
-            f"steps/s, one body at a time {single:.0f} env steps/s, ratio {batched / single:.2f}x (target >= 1.5x)"]
-
-
-def bench_grid_jobs(root):
-    """reproduce --train on the tiny smoke grid with --jobs 1 and --jobs 2 (wall clock)."""
-    cells = [("hopper", a, 0.3, k) for a in ("simple", "oracle") for k in (0, 1)]
-    wall = {}
-    for jobs in (1, 2):
-        t0 = time.perf_counter()
-        run_grid(Artifacts(Path(root) / f"jobs{jobs}"), cells, "smoke", 3, jobs, True, log=lambda *_: None)
-        wall[jobs] = time.perf_counter() - t0
-    return [f"reproduce --train tiny smoke grid ({len(cells)} cells, 3 test bodies): --jobs 1 {wall[1]:.1f} s, "
-            f"--jobs 2 {wall[2]:.1f} s, speed-up {wall[1] / wall[2]:.2f}x (target >= 1.7x)"]
 
 
 if __name__ == "__main__":

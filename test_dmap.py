@@ -451,7 +451,117 @@ def test_history_is_zero_padded_and_oldest_first():
 
 
 # ---------------------------------------------------------------------------------------------
-# 4. Networks and 5. SAC
+# 4. Replay and env workers
+# ---------------------------------------------------------------------------------------------
+
+def test_replay_history_equals_the_online_history():
+    """At episode starts, mid-episode and across the ring's wrap-around."""
+    replay = dmap.Replay("hopper", 2, 2 * 150, prioritized=True)
+    rollout = dmap.Rollout("hopper", 0.3, 2, seed=3)
+    rng, online = np.random.default_rng(0), []
+    try:
+        for _ in range(500):
+            online.append({k: v.copy() for k, v in rollout.obs.items()})
+            rollout.step(rng.uniform(-0.05, 0.05, (2, 3)).astype(np.float32), replay)
+    finally:
+        rollout.close()
+    n, cap = replay.n, replay.cap
+    logical = np.arange(n - cap + dmap.T, n)
+    seen = {"start": 0, "long": 0, "wrapped": 0}
+    for e in range(2):
+        slots = torch.as_tensor(e * cap + logical % cap)
+        batch = replay.gather(slots)
+        for i, j in enumerate(logical):
+            k = int(replay.data["k"][e, j % cap])
+            for key in ("state", "prev_action", "history"):
+                np.testing.assert_array_equal(batch["obs"][key][i].numpy(), online[j][key][e])
+            if j + 1 < n and int(replay.data["k"][e, (j + 1) % cap]) == k + 1:   # same episode
+                for key in ("state", "prev_action", "history"):
+                    np.testing.assert_array_equal(batch["next_obs"][key][i].numpy(), online[j + 1][key][e])
+            seen["start"] += k == 0
+            seen["long"] += k >= dmap.T
+            seen["wrapped"] += j % cap < dmap.T <= k
+    assert n > 2 * cap and all(v > 0 for v in seen.values()), seen
+
+
+def test_prioritised_sampling_follows_priorities():
+    replay = dmap.Replay("hopper", 1, 200, prioritized=True, per_weights="batch")
+    for i in range(300):   # wraps: the T slots before the oldest are retired (priority 0)
+        replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
+                   np.zeros((1, 5)), np.array([i]))
+    live = np.arange(300 - 200 + dmap.T, 300) % 200
+    replay.sample(1)   # new priorities reach the tree at the next sample
+    assert torch.equal(replay.tree.leaves(torch.arange(200)) > 0, torch.isin(torch.arange(200), torch.as_tensor(live)))
+    replay.update_priorities(torch.as_tensor(live[:2]), torch.tensor([9.0, 0.0]))
+    torch.manual_seed(0)
+    slots, _, w = replay.sample(20000)
+    assert set(slots.tolist()) <= set(live.tolist())
+    p = (np.array([9.0, 0.0]) + dmap.PER_EPS) ** dmap.PER_ALPHA
+    total = p.sum() + (len(live) - 2) * 1.0
+    share = (slots == int(live[0])).float().mean().item()
+    assert abs(share - p[0] / total) < 0.01 and w.max() == 1.0 and w.min() > 0
+
+
+def test_importance_weights_are_normalised_by_the_buffer_wide_largest():
+    """RLlib: w_i = (N P(i))^-beta / (N P_min)^-beta, P_min from the smallest stored priority."""
+    replay = dmap.Replay("hopper", 1, 200, prioritized=True)
+    for i in range(100):
+        replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
+                   np.zeros((1, 5)), np.array([i]))
+    replay.sample(1)
+    priority = np.linspace(0.5, 4.0, 100)
+    replay.update_priorities(torch.arange(100), torch.as_tensor(priority))
+    slots, _, w = replay.sample(64)
+    p = (priority + dmap.PER_EPS) ** dmap.PER_ALPHA
+    expected = (p[slots.numpy()] / p.min()) ** -dmap.PER_BETA
+    np.testing.assert_allclose(w.numpy(), expected, rtol=1e-6)
+    assert w.max() < 1.0 or slots.eq(0).any()
+
+
+@pytest.mark.parametrize("n", [1, 64, 65, 4097, 300_000])
+def test_sum_tree_find_is_the_cumsum_search(n):
+    """The 64-ary tree picks what a search of the flat cumulative sum picks, a draw at the very
+    top of the total (a rounding edge) still lands on the last nonzero leaf, and the min tree
+    follows the smallest positive leaf as slots are retired and written."""
+    g = torch.Generator().manual_seed(n)
+    p = torch.rand(n, dtype=torch.float64, generator=g) * (torch.rand(n, generator=g) > 0.3)
+    p[0] = 0.5
+    tree = dmap.SumTree(n, "cpu")
+    tree.set(torch.arange(n), p)
+    assert torch.isclose(tree.total(), p.sum())
+    u = torch.rand(5000, dtype=torch.float64, generator=g) * tree.total()
+    assert torch.equal(tree.find(u), torch.searchsorted(p.cumsum(0), u, right=True))
+    assert tree.find(tree.total()[None]).item() == p.nonzero()[-1].item()
+    assert tree.min_positive() == p[p > 0].min()
+    smallest = torch.where(p > 0, p, torch.inf).argmin(keepdim=True)
+    tree.set(smallest, torch.zeros(1, dtype=torch.float64))                      # retire it
+    tree.set(torch.tensor([n - 1]), torch.tensor([0.25], dtype=torch.float64))
+    q = tree.leaves(torch.arange(n))
+    assert tree.min_positive() == q[q > 0].min()
+    restored = dmap.SumTree(n, "cpu")
+    restored.load_state_dict(tree.state_dict())
+    assert torch.equal(restored.tree, tree.tree)
+
+
+def test_a_sum_tree_write_with_repeated_slots_keeps_each_slots_last_value():
+    """A batch sampled with replacement repeats slots: the CPU's serial write keeps the last value,
+    an unordered (CUDA) one any; the tree keeps the last, so every device agrees."""
+    tree = dmap.SumTree(130, "cpu")
+    tree.set(torch.tensor([3, 70, 3, 129, 70, 3]), torch.tensor([1.0, 2.0, 4.0, 8.0, 16.0, 32.0], dtype=torch.float64))
+    leaves = tree.leaves(torch.arange(130))
+    assert leaves[3] == 32.0 and leaves[70] == 16.0 and leaves[129] == 8.0 and leaves.sum() == 56.0
+    assert tree.total() == 56.0 and tree.min_positive() == 8.0
+
+
+def test_replay_stores_each_transition_once():
+    replay = dmap.Replay("ant", 2, 20_000, prioritized=False)
+    n_s, n_a, n_p = dmap.ENV["ant"].dims
+    raw = (2 * n_s + n_a + 2 + n_p) * 4  # s, s', a, r, done, p as float32
+    assert replay.nbytes() / 20_000 <= 2 * raw
+
+
+# ---------------------------------------------------------------------------------------------
+# 5. Networks and 6. SAC
 # ---------------------------------------------------------------------------------------------
 
 
@@ -716,114 +826,8 @@ def test_freed_memory_is_reused_instead_of_page_faulting():
 
 
 # ---------------------------------------------------------------------------------------------
-# 6-8. Replay, env workers, cells and training
+# 7-8. Cells and training
 # ---------------------------------------------------------------------------------------------
-
-def test_replay_history_equals_the_online_history():
-    """At episode starts, mid-episode and across the ring's wrap-around."""
-    replay = dmap.Replay("hopper", 2, 2 * 150, prioritized=True)
-    rollout = dmap.Rollout("hopper", 0.3, 2, seed=3)
-    rng, online = np.random.default_rng(0), []
-    try:
-        for _ in range(500):
-            online.append({k: v.copy() for k, v in rollout.obs.items()})
-            rollout.step(rng.uniform(-0.05, 0.05, (2, 3)).astype(np.float32), replay)
-    finally:
-        rollout.close()
-    n, cap = replay.n, replay.cap
-    logical = np.arange(n - cap + dmap.T, n)
-    seen = {"start": 0, "long": 0, "wrapped": 0}
-    for e in range(2):
-        slots = torch.as_tensor(e * cap + logical % cap)
-        batch = replay.gather(slots)
-        for i, j in enumerate(logical):
-            k = int(replay.data["k"][e, j % cap])
-            for key in ("state", "prev_action", "history"):
-                np.testing.assert_array_equal(batch["obs"][key][i].numpy(), online[j][key][e])
-            if j + 1 < n and int(replay.data["k"][e, (j + 1) % cap]) == k + 1:   # same episode
-                for key in ("state", "prev_action", "history"):
-                    np.testing.assert_array_equal(batch["next_obs"][key][i].numpy(), online[j + 1][key][e])
-            seen["start"] += k == 0
-            seen["long"] += k >= dmap.T
-            seen["wrapped"] += j % cap < dmap.T <= k
-    assert n > 2 * cap and all(v > 0 for v in seen.values()), seen
-
-
-def test_prioritised_sampling_follows_priorities():
-    replay = dmap.Replay("hopper", 1, 200, prioritized=True, per_weights="batch")
-    for i in range(300):   # wraps: the T slots before the oldest are retired (priority 0)
-        replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
-                   np.zeros((1, 5)), np.array([i]))
-    live = np.arange(300 - 200 + dmap.T, 300) % 200
-    replay.sample(1)   # new priorities reach the tree at the next sample
-    assert torch.equal(replay.tree.leaves(torch.arange(200)) > 0, torch.isin(torch.arange(200), torch.as_tensor(live)))
-    replay.update_priorities(torch.as_tensor(live[:2]), torch.tensor([9.0, 0.0]))
-    torch.manual_seed(0)
-    slots, _, w = replay.sample(20000)
-    assert set(slots.tolist()) <= set(live.tolist())
-    p = (np.array([9.0, 0.0]) + dmap.PER_EPS) ** dmap.PER_ALPHA
-    total = p.sum() + (len(live) - 2) * 1.0
-    share = (slots == int(live[0])).float().mean().item()
-    assert abs(share - p[0] / total) < 0.01 and w.max() == 1.0 and w.min() > 0
-
-
-def test_importance_weights_are_normalised_by_the_buffer_wide_largest():
-    """RLlib: w_i = (N P(i))^-beta / (N P_min)^-beta, P_min from the smallest stored priority."""
-    replay = dmap.Replay("hopper", 1, 200, prioritized=True)
-    for i in range(100):
-        replay.add(np.zeros((1, 15)), np.zeros((1, 3)), np.zeros(1), np.zeros((1, 15)), np.zeros(1),
-                   np.zeros((1, 5)), np.array([i]))
-    replay.sample(1)
-    priority = np.linspace(0.5, 4.0, 100)
-    replay.update_priorities(torch.arange(100), torch.as_tensor(priority))
-    slots, _, w = replay.sample(64)
-    p = (priority + dmap.PER_EPS) ** dmap.PER_ALPHA
-    expected = (p[slots.numpy()] / p.min()) ** -dmap.PER_BETA
-    np.testing.assert_allclose(w.numpy(), expected, rtol=1e-6)
-    assert w.max() < 1.0 or slots.eq(0).any()
-
-
-@pytest.mark.parametrize("n", [1, 64, 65, 4097, 300_000])
-def test_sum_tree_find_is_the_cumsum_search(n):
-    """The 64-ary tree picks what a search of the flat cumulative sum picks, a draw at the very
-    top of the total (a rounding edge) still lands on the last nonzero leaf, and the min tree
-    follows the smallest positive leaf as slots are retired and written."""
-    g = torch.Generator().manual_seed(n)
-    p = torch.rand(n, dtype=torch.float64, generator=g) * (torch.rand(n, generator=g) > 0.3)
-    p[0] = 0.5
-    tree = dmap.SumTree(n, "cpu")
-    tree.set(torch.arange(n), p)
-    assert torch.isclose(tree.total(), p.sum())
-    u = torch.rand(5000, dtype=torch.float64, generator=g) * tree.total()
-    assert torch.equal(tree.find(u), torch.searchsorted(p.cumsum(0), u, right=True))
-    assert tree.find(tree.total()[None]).item() == p.nonzero()[-1].item()
-    assert tree.min_positive() == p[p > 0].min()
-    smallest = torch.where(p > 0, p, torch.inf).argmin(keepdim=True)
-    tree.set(smallest, torch.zeros(1, dtype=torch.float64))                      # retire it
-    tree.set(torch.tensor([n - 1]), torch.tensor([0.25], dtype=torch.float64))
-    q = tree.leaves(torch.arange(n))
-    assert tree.min_positive() == q[q > 0].min()
-    restored = dmap.SumTree(n, "cpu")
-    restored.load_state_dict(tree.state_dict())
-    assert torch.equal(restored.tree, tree.tree)
-
-
-def test_a_sum_tree_write_with_repeated_slots_keeps_each_slots_last_value():
-    """A batch sampled with replacement repeats slots: the CPU's serial write keeps the last value,
-    an unordered (CUDA) one any; the tree keeps the last, so every device agrees."""
-    tree = dmap.SumTree(130, "cpu")
-    tree.set(torch.tensor([3, 70, 3, 129, 70, 3]), torch.tensor([1.0, 2.0, 4.0, 8.0, 16.0, 32.0], dtype=torch.float64))
-    leaves = tree.leaves(torch.arange(130))
-    assert leaves[3] == 32.0 and leaves[70] == 16.0 and leaves[129] == 8.0 and leaves.sum() == 56.0
-    assert tree.total() == 56.0 and tree.min_positive() == 8.0
-
-
-def test_replay_stores_each_transition_once():
-    replay = dmap.Replay("ant", 2, 20_000, prioritized=False)
-    n_s, n_a, n_p = dmap.ENV["ant"].dims
-    raw = (2 * n_s + n_a + 2 + n_p) * 4  # s, s', a, r, done, p as float32
-    assert replay.nbytes() / 20_000 <= 2 * raw
-
 
 def smoke_cfg(env_name="hopper", arch="simple", **kw):
     return dmap.TrainConfig.for_cell(dmap.Cell(env_name, arch, 0.1, 0), "smoke", **kw)
@@ -1782,7 +1786,7 @@ def test_two_drivers_on_one_artifacts_directory(tmp_path, tiny_grid):
 
 
 # ---------------------------------------------------------------------------------------------
-# 11-14. Tables, figures, the command line and the appendix
+# 11-15. The authors' release, tables, figures, benchmarks and the command line
 # ---------------------------------------------------------------------------------------------
 
 def test_help_lists_every_command_with_an_example():
