@@ -12,6 +12,7 @@ The README states every design decision the paper leaves open; `python dmap.py -
 """
 from __future__ import annotations
 
+import collections
 import contextlib
 import copy
 import dataclasses
@@ -1996,29 +1997,29 @@ def check_policy_file(d, load=False):
     be evaluated under this one's name); returns meta.json and the loaded policy (of the bytes
     checked, not the file read again: a retrain may replace it in between) when `load`."""
     d = Path(d)
-    meta = read_json(d / Artifacts.META, "retrain the cell with --force")
+    meta = read_json(Artifacts.files(d).meta, "retrain the cell with --force")
     try:
-        data = (d / Artifacts.POLICY).read_bytes()
+        data = Artifacts.files(d).policy.read_bytes()
         ok = hashlib.sha256(data).hexdigest() == meta["policy_sha256"]
     except (OSError, KeyError, TypeError):
         ok = False
     if not ok:
-        raise DmapError(f"{d / Artifacts.POLICY} is missing, corrupt or does not match meta.json: retrain "
+        raise DmapError(f"{Artifacts.files(d).policy} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
-    state = _torch_load(d / Artifacts.POLICY, data, POLICY_FIX) if load else None
+    state = _torch_load(Artifacts.files(d).policy, data, POLICY_FIX) if load else None
     try:
         here = Artifacts.cell_at(d)
     except DmapError:   # a cell directory copied elsewhere has no name to compare
         return meta, state
     if meta["policy_sha256"] not in _WEIGHTS_CELL:   # the same bytes hold the same cell: load them once
-        loaded = state if state is not None else _torch_load(d / Artifacts.POLICY, data, POLICY_FIX)
+        loaded = state if state is not None else _torch_load(Artifacts.files(d).policy, data, POLICY_FIX)
         cfg = loaded.get("config") if isinstance(loaded, dict) else None
         _WEIGHTS_CELL[meta["policy_sha256"]] = tuple(cfg.get(k) for k in ("env", "arch", "sigma", "seed")) \
             if isinstance(cfg, dict) else None
     theirs = _WEIGHTS_CELL[meta["policy_sha256"]]
     if theirs != (here.env, here.arch, here.sigma, here.seed):
         shown = "/".join(map(str, theirs)) if theirs else "no cell's"
-        raise DmapError(f"{d / Artifacts.POLICY} holds the weights of {shown}, not of {here.label}: it was "
+        raise DmapError(f"{Artifacts.files(d).policy} holds the weights of {shown}, not of {here.label}: it was "
                         "copied or moved here; put it back or retrain the cell with --force")
     return meta, state
 
@@ -2063,6 +2064,9 @@ def load_eval(path, cell, test_sigma, field="returns", testset="ours"):
 
 
 # --- Artifacts: the layout of cached cells and the rules of "done" ----------------------------
+CellFiles = collections.namedtuple("CellFiles", "meta policy config curve checkpoint")
+
+
 class Artifacts:
     """A root of cached cells: the only code that knows where a cell's files are and
     when a cell counts as trained (with which config and profile, intact) or evaluated (on
@@ -2071,12 +2075,18 @@ class Artifacts:
     # A cell's files: this is the only place that spells their names. meta.json is written last (it
     # marks the cell done) and removed first.
     META, POLICY, CONFIG, CURVE, CHECKPOINT = "meta.json", "policy.pt", "config.json", "curve.csv", "checkpoint.pt"
-    FILES = (META, POLICY, CONFIG, CURVE, CHECKPOINT)
+    FILES = (META, POLICY, CONFIG, CURVE, CHECKPOINT)   # CellFiles' order
     EVALS = "eval_sigma*.json"   # and each eval file's name, eval_path's:
     EVAL_NAME = re.compile(rf"eval_sigma([0-9.]+)(?:_bodies(\d+))?(?:_({'|'.join(TESTSETS)}))?\.json")
 
     def __init__(self, root):
         self.root = Path(root)
+
+    @classmethod
+    def files(cls, d):
+        """The paths of cell directory d's files, by role: files(d).policy, .meta, ... (code
+        outside this class names a cell's files only so)."""
+        return CellFiles(*(Path(d) / name for name in cls.FILES))
 
     def dir(self, cell):
         return self.root / cell.env / cell.arch / f"sigma{cell.sigma}" / f"seed{cell.seed}"
@@ -2087,6 +2097,10 @@ class Artifacts:
         tail = ("" if n_bodies == TESTSET_SIZE else f"_bodies{n_bodies}") + \
             ("" if check_choice("test set", testset, TESTSETS) == "ours" else f"_{testset}")
         return self.dir(cell) / f"eval_sigma{test_sigma}{tail}.json"
+
+    def cell_dirs(self):
+        """Every cell directory under the root, sorted."""
+        return sorted(p for p in self.root.glob("*/*/sigma*/seed*") if p.is_dir())
 
     @staticmethod
     def cell_at(d):
@@ -2261,20 +2275,20 @@ class Artifacts:
 def finish_cell(d, cfg, actor, run, device, threads, **extra):
     """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done);
     run: the RunState of section 8."""
-    sha = save_torch_atomic(d / Artifacts.POLICY, {"config": cfg.as_dict(), "actor": actor.state_dict()})
-    write_atomic(d / Artifacts.CONFIG, json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
-    write_atomic(d / Artifacts.CURVE, curve_csv(run.curve))
+    sha = save_torch_atomic(Artifacts.files(d).policy, {"config": cfg.as_dict(), "actor": actor.state_dict()})
+    write_atomic(Artifacts.files(d).config, json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
+    write_atomic(Artifacts.files(d).curve, curve_csv(run.curve))
     meta = run_meta(cfg, run.code, {"env_steps": run.step, "updates": run.updates, "wall_s": round(run.wall_s, 1),
                                     "device": device, "threads": threads, "policy_sha256": sha, **extra})
-    write_atomic(d / Artifacts.META, json.dumps(meta, indent=2) + "\n")
+    write_atomic(Artifacts.files(d).meta, json.dumps(meta, indent=2) + "\n")
 
 
 def load_policy(d):
     """The trained actor of a cell (eval mode), checked against the checksum in its meta.json."""
-    d = Path(d)
-    for name in (Artifacts.POLICY, Artifacts.META):
-        if not (d / name).exists():
-            raise DmapError(f"{d} has no {name}: train the cell first (python dmap.py train ...)")
+    files = Artifacts.files(d)
+    for path in (files.policy, files.meta):
+        if not path.exists():
+            raise DmapError(f"{path.parent} has no {path.name}: train the cell first (python dmap.py train ...)")
     _, state = check_policy_file(d, load=True)
     cfg = state["config"]
     actor, _ = build_nets(cfg["arch"], cfg["env"], **net_options(cfg))
@@ -2400,14 +2414,15 @@ class Resumable:
 
     def __init__(self, d, cfg, status, parts, log, resumed=lambda s: f"at env step {s.step} ({s.updates} updates)"):
         self.d, self.cfg, self.parts = d, cfg, parts
-        self.path, self.state = d / Artifacts.CHECKPOINT, RunState()
+        self.path, self.state = Artifacts.files(d).checkpoint, RunState()
         budget_from = None
         if status == "resume":
             saved = _torch_load(self.path)
             for name, part in parts.items():
                 part.load_state_dict(saved[name])
             self.state = RunState.from_dict(saved["run"])
-            budget_from = saved["config"].get("env_steps") if saved["config"].get("env_steps") != cfg.env_steps else None
+            before = saved["config"].get("env_steps")
+            budget_from = before if before != cfg.env_steps else None
             log(f"{d}: resuming {resumed(self.state)}" + (f", its budget changed from {budget_from:,} to "
                                                           f"{cfg.env_steps:,} env steps" if budget_from else ""))
         # the code that runs from here: meta.json names the commit the run started at, and resumes
@@ -2434,7 +2449,7 @@ class Resumable:
         self.tick()
         states = {name: part.state_dict() for name, part in self.parts.items()} | states
         if self.state.curve:
-            write_atomic(self.d / Artifacts.CURVE, curve_csv(self.state.curve))
+            write_atomic(Artifacts.files(self.d).curve, curve_csv(self.state.curve))
         save_torch_atomic(self.path, {"config": self.cfg.as_dict(), "run": dataclasses.asdict(self.state), **states})
 
     def stop_point(self, where, **states):
@@ -2617,7 +2632,7 @@ def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
         log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
         train(oracle_cfg, artifacts.root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
-    oracle_sha = json.loads((oracle_dir / Artifacts.META).read_text())["policy_sha256"]
+    oracle_sha = json.loads(Artifacts.files(oracle_dir).meta.read_text())["policy_sha256"]
     actor = RMAActor(*ENV[cfg.env].dims, precision=cfg.precision, conv=cfg.conv)
     actor.oracle.load_state_dict(oracle.state_dict())
     actor.to(device)
@@ -2853,7 +2868,7 @@ def evaluate_cell(root, cell, test_sigmas=SIGMAS_TEST, jobs=1, force=False, n_bo
     artifacts = Artifacts(root)
     env_name, arch, source = cell.env, cell.arch, artifacts.dir(cell.source)
     actor, _ = load_policy(source)   # checked against meta.json once, shared by every chunk
-    meta = json.loads((source / Artifacts.META).read_text())
+    meta = json.loads(Artifacts.files(source).meta.read_text())
     written, code = [], code_version()
     for test_sigma in test_sigmas:
         path = artifacts.eval_path(cell, test_sigma, n_bodies, testset)
@@ -2919,10 +2934,10 @@ def verify_integrity(root):
             except DmapError as e:   # an eval file on it fails with the same line: kept once
                 problems[str(e)] = None
     artifacts = Artifacts(root)
-    for d in sorted(p for p in Path(root).glob("*/*/sigma*/seed*") if p.is_dir()):
+    for d in artifacts.cell_dirs():
         try:
             cell = Artifacts.cell_at(d)
-            meta = artifacts.intact(cell)[0] if (artifacts.dir(cell.source) / Artifacts.META).exists() else None
+            meta = artifacts.intact(cell)[0] if Artifacts.files(artifacts.dir(cell.source)).meta.exists() else None
         except (OSError, DmapError) as e:
             problems[str(e)] = None
             continue
@@ -2996,9 +3011,9 @@ def measured_train_s(artifacts, profile):
     """{(env, arch): the median wall time (s) of the cells of `profile` trained under artifacts}, from
     their meta.json: what a cell took, one thread each, two trainers on a 2-core machine."""
     times = {}
-    for path in artifacts.root.glob(f"*/*/sigma*/seed*/{Artifacts.META}"):
+    for d in artifacts.cell_dirs():
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
-            cell = Artifacts.cell_at(path.parent)
+            cell = Artifacts.cell_at(d)
             meta = artifacts.meta(cell, profile)   # a pilot of another budget does not count
             if meta is not None and meta["wall_s"] > 0:
                 times.setdefault((cell.env, cell.arch), []).append(float(meta["wall_s"]))
@@ -3136,7 +3151,7 @@ def _ray_map(tasks, cpus_per_cell, stop):
                 with contextlib.suppress(Exception):
                     ray.get(ref)
                 root, cell = refs[ref][:2]
-                if (Artifacts(root).dir(cell.source) / Artifacts.CHECKPOINT).exists():
+                if Artifacts.files(Artifacts(root).dir(cell.source)).checkpoint.exists():
                     yield refs[ref], Interrupted("stopped", stop["signal"])
             return
         if not ready:
@@ -3167,7 +3182,7 @@ def training_progress(d, cfg):
     """A run's last curve row against its config, in words: SAC's env steps, return and speed, or
     RMA phase 2's round and student return; None before its first row."""
     try:   # a curve being replaced, or not yet written
-        row = read_curve(Path(d) / Artifacts.CURVE)[-1]
+        row = read_curve(Artifacts.files(d).curve)[-1]
     except (DmapError, IndexError):
         return None
     if "round" in row.dtype.names:   # rounds count from 0
@@ -3192,7 +3207,7 @@ def _heartbeat(artifacts, cells, profile, log, every):
         for c in trained:
             d = artifacts.dir(c)
             with contextlib.suppress(OSError):
-                if (d / Artifacts.CURVE).stat().st_mtime >= since and (
+                if Artifacts.files(d).curve.stat().st_mtime >= since and (
                         p := training_progress(d, TrainConfig.for_cell(c, profile))):
                     log(f"  {c.label}: {p}")
 
@@ -3895,7 +3910,7 @@ def fig_curves(ctx):
                 missing += lost if col < 2 else []
                 if lost:
                     continue
-                curves = [read_curve(d / Artifacts.CURVE) for d in cells.values()]
+                curves = [read_curve(Artifacts.files(d).curve) for d in cells.values()]
                 if any(column not in c.dtype.names for c in curves):   # trained before speeds were kept
                     continue
                 n = min(len(c) for c in curves)
@@ -4504,7 +4519,7 @@ def bench_train(steps=3000, learning_starts=1000):
                                        log_every=steps, checkpoint_every=10 * steps, precision=precision, conv=conv)
             d = train(cfg, Path(tmp) / "-".join(map(str, run)), device="cpu", threads=1, progress=False,
                       log=lambda *_: None)
-            ours[run] = rate = steps / json.loads((d / Artifacts.META).read_text())["wall_s"]
+            ours[run] = rate = steps / json.loads(Artifacts.files(d).meta.read_text())["wall_s"]
             target = {"bf16": 1.8, "banded": 1.25}.get("bf16" if precision == "bf16" else conv)
             versus = (f"; {rate / ours[arch, utd, prioritized, 'fp32', 'conv1d']:.2f}x the fp32 Conv1d "
                       f"(target >= {target}x)" if target else "")
