@@ -33,11 +33,6 @@ ENVS = dmap.ENV_NAMES
 dmap.init_process()   # what every CLI command does first (malloc settings)
 
 
-def body_files():
-    return sorted(f for f in os.listdir("/dev/shm") if f.startswith("dmap_body_")) \
-        if os.path.isdir("/dev/shm") else []
-
-
 def run_cli(*args, **kw):
     return subprocess.run([sys.executable, dmap.__file__, *args], capture_output=True, text=True,
                           timeout=300, **kw)
@@ -295,13 +290,21 @@ def test_a_switched_body_is_seen_at_once_and_weighed_anew():
     env.close()
 
 
-def test_no_temp_files_left_behind():
-    before = body_files()
+def test_no_temp_files_left_behind(monkeypatch):
+    """Every body's temp MJCF is removed once loaded (counted by this process's own files: other
+    processes on the machine build bodies in /dev/shm too)."""
+    made, real = [], dmap.tempfile.mkstemp
+
+    def recording(*args, **kw):
+        fd, path = real(*args, **kw)
+        made.append(path)
+        return fd, path
+    monkeypatch.setattr(dmap.tempfile, "mkstemp", recording)
     env = gym.make(dmap.ENV["walker"].gym_id, sigma=0.5)
     for i in range(5):
         env.reset(seed=i)
     env.unwrapped.set_morphology(np.zeros(5))
-    assert body_files() == before
+    assert len(made) >= 6 and not any(os.path.exists(path) for path in made)
 
 
 def _build_and_read(args):
