@@ -284,7 +284,7 @@ class EnvSpec:
     replay_size: int = 300_000
     prioritized: bool = True  # PER, as the paper has it for all but the Ant
     # {profile: env steps} where this body needs more than the profile's to leave the standing
-    # phase, at the profile's UTD (chosen from training curves: the README's "How the budget was chosen")
+    # phase, at the profile's UTD (chosen from training curves: the README's pilots of the σ = 0.3 row)
     env_steps: dict = dataclasses.field(default_factory=dict)
 
     @property
@@ -340,7 +340,7 @@ ENV = {
             ("foot_length", "length", ("foot_geom", "foot_left_geom")),
         ), _state_names(_WALKER_JOINTS, ("foot_contact", "foot_left_contact")), _WALKER_JOINTS,
         # Simple at 1 M stands (training speed ~0 from 200 k on); 2 M: the most a DMAP cell fits in
-        # 6 h of one core with native bf16
+        # 6 h of one core with native bf16, by the cost model (alone on the core)
         env_steps={"medium": 2_000_000}),
     "hopper": EnvSpec(
         "Hopper", 3, "HopperBulletEnv-v0", "dmap/HopperMorph-v0", "hopper.xml", (
