@@ -1997,29 +1997,30 @@ def check_policy_file(d, load=False):
     be evaluated under this one's name); returns meta.json and the loaded policy (of the bytes
     checked, not the file read again: a retrain may replace it in between) when `load`."""
     d = Path(d)
-    meta = read_json(Artifacts.files(d).meta, "retrain the cell with --force")
+    files = Artifacts.files(d)
+    meta = read_json(files.meta, "retrain the cell with --force")
     try:
-        data = Artifacts.files(d).policy.read_bytes()
+        data = files.policy.read_bytes()
         ok = hashlib.sha256(data).hexdigest() == meta["policy_sha256"]
     except (OSError, KeyError, TypeError):
         ok = False
     if not ok:
-        raise DmapError(f"{Artifacts.files(d).policy} is missing, corrupt or does not match meta.json: retrain "
+        raise DmapError(f"{files.policy} is missing, corrupt or does not match meta.json: retrain "
                         "the cell with --force")
-    state = _torch_load(Artifacts.files(d).policy, data, POLICY_FIX) if load else None
+    state = _torch_load(files.policy, data, POLICY_FIX) if load else None
     try:
         here = Artifacts.cell_at(d)
     except DmapError:   # a cell directory copied elsewhere has no name to compare
         return meta, state
     if meta["policy_sha256"] not in _WEIGHTS_CELL:   # the same bytes hold the same cell: load them once
-        loaded = state if state is not None else _torch_load(Artifacts.files(d).policy, data, POLICY_FIX)
+        loaded = state if state is not None else _torch_load(files.policy, data, POLICY_FIX)
         cfg = loaded.get("config") if isinstance(loaded, dict) else None
         _WEIGHTS_CELL[meta["policy_sha256"]] = tuple(cfg.get(k) for k in ("env", "arch", "sigma", "seed")) \
             if isinstance(cfg, dict) else None
     theirs = _WEIGHTS_CELL[meta["policy_sha256"]]
     if theirs != (here.env, here.arch, here.sigma, here.seed):
         shown = "/".join(map(str, theirs)) if theirs else "no cell's"
-        raise DmapError(f"{Artifacts.files(d).policy} holds the weights of {shown}, not of {here.label}: it was "
+        raise DmapError(f"{files.policy} holds the weights of {shown}, not of {here.label}: it was "
                         "copied or moved here; put it back or retrain the cell with --force")
     return meta, state
 
@@ -2275,12 +2276,13 @@ class Artifacts:
 def finish_cell(d, cfg, actor, run, device, threads, **extra):
     """Write policy.pt, config.json, curve.csv, then meta.json (its presence marks the cell done);
     run: the RunState of section 8."""
-    sha = save_torch_atomic(Artifacts.files(d).policy, {"config": cfg.as_dict(), "actor": actor.state_dict()})
-    write_atomic(Artifacts.files(d).config, json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
-    write_atomic(Artifacts.files(d).curve, curve_csv(run.curve))
+    files = Artifacts.files(d)
+    sha = save_torch_atomic(files.policy, {"config": cfg.as_dict(), "actor": actor.state_dict()})
+    write_atomic(files.config, json.dumps(cfg.as_dict(), indent=2, sort_keys=True) + "\n")
+    write_atomic(files.curve, curve_csv(run.curve))
     meta = run_meta(cfg, run.code, {"env_steps": run.step, "updates": run.updates, "wall_s": round(run.wall_s, 1),
                                     "device": device, "threads": threads, "policy_sha256": sha, **extra})
-    write_atomic(Artifacts.files(d).meta, json.dumps(meta, indent=2) + "\n")
+    write_atomic(files.meta, json.dumps(meta, indent=2) + "\n")
 
 
 def load_policy(d):
