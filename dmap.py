@@ -3228,17 +3228,27 @@ def _heartbeat(artifacts, cells, profile, log, every):
         thread.join()
 
 
+def grid_waves(artifacts, cells, profile, n_bodies, train_missing):
+    """The cells in two waves (RMA and DMAP-ne read the Oracle and DMAP cells, so they come
+    second), each longest first, so that the last cells to finish are short: a cell's time is
+    reproduce's estimate, from the measured wall times of trained cells where there are some and
+    counting only what it still has to train."""
+    measured = measured_train_s(artifacts, profile)
+    trained = (lambda c: artifacts.trained(c, profile) is not None) if train_missing else (lambda c: True)
+    cost = {c: estimate_cpu_s([c], profile, n_bodies, trained, measured) for c in cells}
+    return [sorted((c for c in cells if (c.trains != (c,)) == second), key=lambda c: -cost[c])
+            for second in (False, True)]
+
+
 def run_grid(artifacts, cells, profile, n_bodies, jobs, train_missing, log=print, executor="local",
              cpus_per_cell=1, testset="ours"):
     """Fill the cells (train + eval, or eval only); {cell: error} of the ones that failed.
 
-    executor "local": `jobs` processes here; "ray": one Ray task per cell (start_ray first).
-    Two waves: RMA and DMAP-ne read the Oracle and DMAP cells, so they run after them."""
+    executor "local": `jobs` processes here; "ray": one Ray task per cell (start_ray first),
+    in grid_waves' order."""
     check_positive("jobs", jobs)
     cells = [c if isinstance(c, Cell) else Cell(*c) for c in cells]
-    waves = [sorted((c for c in cells if (c.trains != (c,)) == second),
-                    key=lambda c: -estimate_cpu_s([c], profile))
-             for second in (False, True)]   # longest first: the last cells to finish are short
+    waves = grid_waves(artifacts, cells, profile, n_bodies, train_missing)
     failed, done, total, stopped = {}, 0, len(cells), []
     with _stop_signals() as stop, _progress(True, total, "cells") as bar, \
             _heartbeat(artifacts, cells, profile, log, PROGRESS_EVERY_S) as no_fork_while:

@@ -1597,6 +1597,22 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "medium") == {}
 
 
+def test_the_grid_runs_what_is_left_to_train_longest_first(tmp_path):
+    """A trained cell only evaluates, so it goes after the ones still to train, whatever its arch;
+    a measured wall time orders its kind; RMA and DMAP-ne wait for the cells they read."""
+    cell = functools.partial(dmap.Cell, "hopper", sigma=0.3, seed=0)
+    _stand_in_cell(tmp_path, cell("dmap"), "smoke")
+    artifacts = dmap.Artifacts(tmp_path)
+    first, second = dmap.grid_waves(artifacts, [cell("simple"), cell("dmap"), cell("tcn"), cell("rma")], "smoke",
+                                    3, train_missing=True)
+    assert first == [cell("tcn"), cell("simple"), cell("dmap")] and second == [cell("rma")]
+    meta = tmp_path / "hopper" / "dmap" / "sigma0.3" / "seed0" / "meta.json"
+    meta.write_text(json.dumps(json.loads(meta.read_text()) | {"wall_s": 1e6}))   # dmap cells take long here
+    cells = [cell("simple"), cell("dmap", seed=1), cell("tcn")]
+    assert dmap.grid_waves(artifacts, cells, "smoke", 3, train_missing=True)[0][0] == cell("dmap", seed=1)
+    assert dmap.grid_waves(artifacts, cells, "smoke", 3, train_missing=False)[0] == cells   # eval only: as given
+
+
 def test_reproduce_bad_input_is_one_clear_line(tmp_path):
     for args, message in ((["--tables", "tab:nope"], "unknown table"), (["--format", "xls"], "unknown format"),
                           (["--envs", ","], "empty list"), (["--jobs", "0"], "jobs")):
