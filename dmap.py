@@ -152,6 +152,9 @@ PAPER_ARCH_ORDER = tuple(sorted(ARCH, key=lambda a: ARCH[a].column))   # the pap
 LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
                  "time_limit": "bootstrap", "attention": DEFAULT_ATTENTION, "precision": "fp32", "conv": "conv1d"}
 NOT_IN_CONFIG_IDENTITY = ("checkpoint_every",)  # how often we save does not change the result
+# How a run computes, not what: chosen per machine (native bf16 or not), fixed for a run's life
+# (a checkpoint resumes as it started), and no part of which result a cell is.
+HOW_IT_RUNS = ("precision", "conv")
 
 
 class DmapError(ValueError):
@@ -2136,6 +2139,21 @@ class Artifacts:
                 return "done"
         return "resume" if (d / self.CHECKPOINT).exists() else "new"
 
+    def how_it_ran(self, cell):
+        """The HOW_IT_RUNS values of the run the cell holds (its config.json, else its checkpoint's
+        config; a key it predates: its legacy value); {} when it holds none or it cannot be read
+        (status() then says why)."""
+        d = self.dir(cell)
+        with contextlib.suppress(DmapError, OSError, KeyError, TypeError):
+            if (d / self.CONFIG).exists():
+                stored = read_json(d / self.CONFIG, "")
+            elif (d / self.CHECKPOINT).exists():
+                stored = _torch_load(d / self.CHECKPOINT)["config"]
+            else:
+                return {}
+            return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if k in TrainConfig.for_cell(cell).as_dict()}
+        return {}
+
     def retrain(self, cfg):
         """--force: 'resume' an unfinished run of exactly cfg (a forced run that was stopped:
         the same command resumes it); else remove the cell's weights, curve, checkpoint and eval
@@ -2222,7 +2240,7 @@ class Artifacts:
         except (OSError, DmapError):
             return None
         if profile is not None and (meta.get("profile") != profile or config_diff(
-                stored, TrainConfig.for_cell(cell.source, profile).as_dict(), ignore=("precision", "conv"))):
+                stored, TrainConfig.for_cell(cell.source, profile).as_dict(), ignore=HOW_IT_RUNS)):
             return None
         return meta
 
@@ -2671,6 +2689,23 @@ def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
     return d
 
 
+def config_to_train(artifacts, cell, profile, device="cpu", force=False, log=print, **overrides):
+    """The config `train` runs for cell: the profile's and the flags', with the precision and
+    conv of the run the cell already holds where no flag sets them (HOW_IT_RUNS: a cell trained
+    or started on a machine with other defaults is done, or resumes, as it ran); --force takes
+    this machine's defaults."""
+    given = {k: v for k, v in overrides.items() if v is not None}
+    kept = {} if force else {k: v for k, v in artifacts.how_it_ran(cell).items() if k not in given}
+    cfg = TrainConfig.for_cell(cell, profile, device, **kept | given)
+    ours = TrainConfig.for_cell(cell, profile, device, **given)
+    changed = {k: getattr(cfg, k) for k in kept if getattr(cfg, k) != getattr(ours, k)}
+    if changed and not Artifacts.files(artifacts.dir(cell)).meta.exists():   # a finished cell just is done
+        log(f"{artifacts.dir(cell)}: goes on with {', '.join(f'{k} {v}' for k, v in changed.items())}, as its run "
+            f"started (this machine's default: {', '.join(str(getattr(ours, k)) for k in changed)}); --force "
+            "restarts it with the default")
+    return cfg
+
+
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
     """Train one cell (SAC) into root/<env>/<arch>/sigma<σ>/seed<k>; resumable."""
     artifacts = Artifacts(root)
@@ -3056,8 +3091,8 @@ def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: F
 def fill_cell(artifacts, cell, profile, n_bodies, train_missing=True, testset="ours", log=lambda *_: None):
     """Train the cell if asked and needed (dmap-ne: its dmap cell), then evaluate it on `testset`."""
     if train_missing and artifacts.trained(cell, profile) is None:   # a trained cell is evaluated as it is
-        train(TrainConfig.for_cell(cell.source, profile), artifacts.root, device="cpu", threads=1, progress=False,
-              log=log)
+        train(config_to_train(artifacts, cell.source, profile, log=log), artifacts.root, device="cpu", threads=1,
+              progress=False, log=log)
     evaluate_cell(artifacts.root, cell, n_bodies=n_bodies, log=log, testset=testset)
 
 
@@ -4743,8 +4778,8 @@ def train_command(env_name, arch, sigma, seed, profile, device, threads, force, 
 
     Example: python dmap.py train --env hopper --arch dmap --sigma 0.3 --seed 0 --profile smoke
     """
-    cfg = TrainConfig.for_cell(Cell(env_name, check_trainable(arch), sigma, seed), profile, pick_device(device),
-                               **overrides)
+    cfg = config_to_train(Artifacts(artifacts), Cell(env_name, check_trainable(arch), sigma, seed), profile,
+                          pick_device(device), force, click.echo, **overrides)
     train(cfg, artifacts, device=device, threads=threads, force=force, log=click.echo)
 
 

@@ -1132,6 +1132,41 @@ def test_precision_is_part_of_the_cell_and_a_cpu_without_bf16_falls_back(tmp_pat
     assert smoke_cfg(arch="dmap", batch_size=32).precision == "fp32"   # bf16 would not apply to its batches
 
 
+def test_a_run_keeps_its_precision_and_conv_on_a_machine_with_other_defaults(tmp_path, monkeypatch):
+    """Started without native bf16 (fp32, banded), stopped, then run where bf16 is native: it goes
+    on fp32 and banded, and is done there too; a flag that asks otherwise is refused; --force
+    takes the machine's defaults."""
+    class Stopped(Exception):
+        pass
+
+    def stop_before_the_save(self, *args, **kw):
+        raise Stopped
+    artifacts, cell, quiet = dmap.Artifacts(tmp_path), dmap.Cell("hopper", "dmap", 0.1, 0), lambda *_: None
+    monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
+    real_finish = dmap.Resumable.finish
+    monkeypatch.setattr(dmap.Resumable, "finish", stop_before_the_save)
+    with pytest.raises(Stopped):
+        dmap.train(dmap.config_to_train(artifacts, cell, "smoke"), tmp_path, progress=False, log=quiet)
+    monkeypatch.setattr(dmap.Resumable, "finish", real_finish)
+    monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": True)
+    lines = []
+    cfg = dmap.config_to_train(artifacts, cell, "smoke", log=lines.append)
+    assert (cfg.precision, cfg.conv) == ("fp32", "banded")
+    assert "goes on with precision fp32, conv banded, as its run started (this machine's default: bf16, conv1d)" \
+        in lines[0]
+    d = dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert "resuming at env step 600" in lines[1]
+    stored = json.loads((d / "config.json").read_text())
+    assert (stored["precision"], stored["conv"]) == ("fp32", "banded")
+    lines = []
+    assert dmap.train(dmap.config_to_train(artifacts, cell, "smoke", log=lines.append), tmp_path, progress=False,
+                      log=lines.append) == d and len(lines) == 1 and "already trained" in lines[0]
+    with pytest.raises(dmap.DmapError, match=r"another config \(precision: stored 'fp32' != asked 'bf16'\)"):
+        dmap.train(dmap.config_to_train(artifacts, cell, "smoke", precision="bf16"), tmp_path, progress=False, log=quiet)
+    assert (dmap.config_to_train(artifacts, cell, "smoke", force=True).precision,
+            dmap.config_to_train(artifacts, cell, "smoke", force=True).conv) == ("bf16", "conv1d")
+
+
 def test_conv_is_part_of_the_cell_chosen_by_the_cpu_and_honoured_by_every_path(tmp_path, monkeypatch):
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
     assert [dmap.default_conv(a) for a in ("tcn", "rma", "dmap")] == ["conv1d", "conv1d", "banded"]
