@@ -2151,7 +2151,8 @@ class Artifacts:
                 stored = _torch_load(d / self.CHECKPOINT)["config"]
             else:
                 return {}
-            return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if k in TrainConfig.for_cell(cell).as_dict()}
+            applies = TrainConfig.for_cell(cell).as_dict()   # conv: the encoder archs only
+            return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if k in applies}
         return {}
 
     def retrain(self, cfg):
