@@ -42,8 +42,8 @@ from torch.nn import functional as F
 
 # =============================================================================================
 # 1. Constants, profiles and the archs
-# Owns every fixed number of the paper and of the authors' SAC, the profiles, the arch records
-# (ArchSpec) and the errors; uses nothing else in this file.
+# Owns the paper's fixed numbers (but SAC's and RMA's hyperparameters: TrainConfig's fields, section
+# 7), the profiles, the arch records (ArchSpec) and the errors; uses nothing else in this file.
 # =============================================================================================
 
 T = 30                                  # history length (transitions), paper Appendix A.2
@@ -59,11 +59,12 @@ TESTSET_DIR = ROOT / "artifacts" / "testsets"
 # Test bodies come from this entropy; training seeds are small integers, so the streams differ.
 TESTSET_ENTROPY = 0x444D41505F54455354534554535F3230  # "DMAP_TESTSETS_20"
 MORPH_STREAM = 1  # spawn key of an env's morphology RNG, apart from the stock joint-noise RNG
-# Budgets (the README's "Training, evaluation, the grid"); every value can be overridden by a flag
-# of `train` (RMA_PROFILES' cannot).
+# Budgets (the README's "Training, evaluation, the grid"): TrainConfig's fields that a profile
+# sets, each can be overridden by a flag of `train` (but the rma_ ones, phase 2's: rma cells only).
 PROFILES = {
     "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2, "buffer_size": 4000,
-              "log_every": 100, "checkpoint_every": 200},
+              "log_every": 100, "checkpoint_every": 200,
+              "rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
     "quick": {"env_steps": 200_000, "utd": 0.25, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 2000, "checkpoint_every": 10_000},
     # Oracle on hopper sigma 0.3 stands at 200-600 k env steps and hops from ~700 k (the README's
@@ -78,26 +79,11 @@ PROFILES = {
 # figures, so that a bare command finds them. smoke is the tests'.
 DEFAULT_PROFILE = "medium"
 
-SAC_HPARAMS = {"gamma": 0.995, "batch_size": 256, "lr": 3e-4, "tau": 0.005, "initial_alpha": 1.0,
-               # where the paper is silent, the authors' RLlib 1.6 SAC (sac_torch_policy):
-               "critic_loss": "huber",      # Huber (delta 1), a mean per critic; "mse": squared error
-               "per_priority": "mean",      # PER priority 0.5 (|td1| + |td2|); "max": the larger one
-               "per_weights": "buffer",     # IS weights / the buffer-wide largest; "batch": the batch's
-               "adam_eps": 1e-7,
-               # our deliberate deviation: RLlib (no_done_at_end false) ends the bootstrap at the
-               # 1000-step limit; "bootstrap" treats the limit as a truncation, as it is
-               "time_limit": "bootstrap"}
+# SAC's hyperparameters and RMA phase 2's are TrainConfig's fields (section 7), with their values.
 SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
                "per_weights": ("buffer", "batch"), "time_limit": ("bootstrap", "terminal")}
 
 PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
-# RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors'
-# code): rounds x episodes gathered by the student, epochs over the growing set.
-RMA_HPARAMS = {"rma_lr": 1e-3, "rma_batch_size": 32}
-RMA_PROFILES = {"smoke": {"rma_rounds": 2, "rma_episodes": 4, "rma_epochs": 2, "rma_max_steps": 100},
-                "quick": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
-                "medium": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000},
-                "paper": {"rma_rounds": 10, "rma_episodes": 20, "rma_epochs": 10, "rma_max_steps": 1000}}
 ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
 DEFAULT_ATTENTION = "formula"
 PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
@@ -122,7 +108,7 @@ class ArchSpec:
     weights_of: str = None      # never trained: evaluated with this arch's weights (ablate: encoding zeroed)
     ablate: bool = False
     needs: str = None           # its training starts from this arch's cell of the same key
-    phase2: bool = False        # trained by RMA's phase 2 (RMA_HPARAMS), not by SAC
+    phase2: bool = False        # trained by RMA's phase 2 (TrainConfig's rma_ fields), not by SAC
     # seconds per gradient update (batch 256, one thread) on hopper and on ant (18 and 36 history
     # channels), measured on this project's 2-core machine (`bench --what update`); other bodies
     # are priced by their channel count in between (_train_cpu_s). Estimates only.
@@ -1192,7 +1178,7 @@ def precision_reason(arch, precision, device_type):
     if not ARCH[arch].encoder:
         return "no history encoder to run in bf16"
     if ARCH[arch].phase2 and precision == "fp32":
-        return f"phase 2's batches of {RMA_HPARAMS['rma_batch_size']} are below bf16's {BF16_MIN_BATCH}"
+        return f"phase 2's batches (rma_batch_size) are below bf16's {BF16_MIN_BATCH}"
     native = native_bf16(device_type)
     if precision == "bf16":
         return "native bf16 on this " + device_type if native else "asked for, but emulated on this " + device_type
@@ -1573,9 +1559,10 @@ def pick(obs, module):
 
 
 class SAC:
-    """Actor, twin critic + target, log alpha and their Adam optimisers (one object to save)."""
+    """Actor, twin critic + target, log alpha and their Adam optimisers (one object to save); hp:
+    sac_hparams() of a cell's config (section 7)."""
 
-    def __init__(self, arch, env_name, device="cpu", hp=SAC_HPARAMS, **net_options):
+    def __init__(self, arch, env_name, hp, device="cpu", **net_options):
         self.hp, self.device = dict(hp), torch.device(device)
         self.actor, self.critic = (m.to(self.device) for m in build_nets(arch, env_name, **net_options))
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
@@ -1759,65 +1746,78 @@ def budget(profile, env_name):
     return PROFILES[profile] | ({"env_steps": steps} if steps else {})
 
 
-def _option(help, type=None, choices=None):
-    """A TrainConfig field that `train` exposes as --<name> (None: the profile's or the default)."""
-    return dataclasses.field(default=None, metadata={"help": help, "type": type, "choices": choices})
+def _option(help, type=None, choices=None, default=None):
+    """A TrainConfig field that `train` exposes as --<name> (the flag's None: the field's default,
+    or the profile's, body's or machine's where the default is None)."""
+    return dataclasses.field(default=default, metadata={"help": help, "type": type, "choices": choices})
+
+
+def applies(key, arch):
+    """Whether a TrainConfig field is part of an arch's config (attention: DMAP's K; conv: the
+    history encoders; rma_: phase 2)."""
+    spec = ARCH[arch]
+    return spec.phase2 if key.startswith("rma_") else spec.attention if key == "attention" else \
+        spec.encoder if key == "conv" else True
 
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
     """Everything that determines a cell's result, validated on construction.
 
-    The values are section 1's tables, each written once there (SAC and the networks read them
-    before this class exists): for_cell() merges, later winning, SAC_HPARAMS, the profile
-    (PROFILES), the body (replay, PER, EnvSpec.env_steps), the arch (RMA_*, attention, conv,
-    precision) and the flags. A field that does not apply to the arch stays None and is left out
-    of config.json (as_dict()). The fields made with _option() are the `train` command's options."""
+    A field's default is its value, as the paper and the authors' code give it; a default of None
+    is set per cell by for_cell(), which merges, later winning, the body (replay, PER), the
+    profile (PROFILES, EnvSpec.env_steps), the machine (precision, conv) and the flags. A field
+    that does not apply to the arch (applies()) is left out of config.json (as_dict()). The
+    fields made with _option() are the `train` command's options."""
     # the cell and its budget profile
     env: str
     arch: str
     sigma: float
     seed: int
     profile: str
-    # budget (PROFILES): an update costs ~100 env steps, so budgets spend env steps freely
+    # budget, per profile (PROFILES): an update costs ~100 env steps, so budgets spend env steps freely
     env_steps: int = _option("Override the profile's env steps.", int)
     utd: float = _option("Gradient updates per env step.", float)
     learning_starts: int = _option("Uniform random env steps before learning.", int)
     num_envs: int = _option("Env worker processes.", int)
     log_every: int = _option("Env steps between curve.csv rows.", int)
     checkpoint_every: int = _option("Env steps between checkpoints.", int)
-    # replay: prioritised for all but ant
+    # replay, per body (EnvSpec): prioritised for all but ant
     buffer_size: int = _option("Replay capacity (transitions).", int)
     prioritized: bool = None
-    # the paper's SAC (SAC_HPARAMS)
-    gamma: float = None
-    batch_size: int = None
-    lr: float = None
-    tau: float = None
-    initial_alpha: float = None
-    # where the paper is silent: the authors' RLlib 1.6 SAC, and our one deviation (time_limit)
-    critic_loss: str = _option("Default: huber (RLlib).", choices=SAC_CHOICES["critic_loss"])
-    per_priority: str = _option("PER priority from the twins' |TD|. Default: mean (RLlib).",
-                                choices=SAC_CHOICES["per_priority"])
+    # the paper's SAC (its Appendix, "Hyperparameters")
+    gamma: float = 0.995
+    batch_size: int = 256
+    lr: float = 3e-4
+    tau: float = 0.005
+    initial_alpha: float = 1.0
+    # where the paper is silent: the authors' RLlib 1.6 SAC (sac_torch_policy)
+    critic_loss: str = _option("Default: huber (RLlib; delta 1, a mean per critic), or mse.",
+                               choices=SAC_CHOICES["critic_loss"], default="huber")
+    per_priority: str = _option("PER priority from the twins' |TD|: their mean (default, RLlib) or the larger.",
+                                choices=SAC_CHOICES["per_priority"], default="mean")
     per_weights: str = _option("Importance weights normalised by the buffer's or the batch's largest. "
-                               "Default: buffer (RLlib).", choices=SAC_CHOICES["per_weights"])
-    adam_eps: float = _option("Default: 1e-7 (RLlib).", float)
+                               "Default: buffer (RLlib).", choices=SAC_CHOICES["per_weights"], default="buffer")
+    adam_eps: float = _option("Default: 1e-7 (RLlib).", float, default=1e-7)
+    # our one deviation: RLlib (no_done_at_end false) ends the bootstrap at the 1000-step limit;
+    # "bootstrap" treats the limit as the truncation it is
     time_limit: str = _option("Bootstrap at the 1000-step limit (default) or treat it as terminal (RLlib).",
-                              choices=SAC_CHOICES["time_limit"])
-    # networks and precision
+                              choices=SAC_CHOICES["time_limit"], default="bootstrap")
+    # networks and precision (precision and conv: per machine, HOW_IT_RUNS)
     attention: str = _option("DMAP only: the paper's formula (default) or the authors' released computation.",
-                             choices=ATTENTIONS)
+                             choices=ATTENTIONS, default=DEFAULT_ATTENTION)
     precision: str = _option("Of the history encoders (tcn, dmap; batches of 64 or more). Default: bf16 where "
                              "the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
     conv: str = _option("How the history encoder's fp32 conv stack runs (tcn, dmap, rma). Default: banded "
                         "GEMMs for dmap on a CPU without native bf16, else conv1d (Conv1d).", choices=CONVS)
-    # RMA phase 2 (rma only; RMA_HPARAMS, RMA_PROFILES)
-    rma_lr: float = None
-    rma_batch_size: int = None
-    rma_rounds: int = None
-    rma_episodes: int = None
-    rma_epochs: int = None
-    rma_max_steps: int = None
+    # RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors'
+    # code): rounds x episodes gathered by the student, epochs over the growing set
+    rma_lr: float = 1e-3
+    rma_batch_size: int = 32
+    rma_rounds: int = 10
+    rma_episodes: int = 20
+    rma_epochs: int = 10
+    rma_max_steps: int = 1000
 
     @classmethod
     def for_cell(cls, cell, profile=DEFAULT_PROFILE, device="cpu", **overrides):
@@ -1825,16 +1825,16 @@ class TrainConfig:
         run trains on) decides the default precision."""
         check_trainable(cell.arch)
         check_choice("profile", profile, PROFILES)
-        env, arch = ENV[cell.env], ARCH[cell.arch]
-        values = {"buffer_size": env.replay_size, "prioritized": env.prioritized, **SAC_HPARAMS,
-                  **budget(profile, cell.env), **(RMA_HPARAMS | RMA_PROFILES[profile] if arch.phase2 else {}),
-                  **({"attention": DEFAULT_ATTENTION} if arch.attention else {}),
-                  **({"conv": default_conv(cell.arch, device)} if arch.encoder else {}),
+        env = ENV[cell.env]
+        values = {"buffer_size": env.replay_size, "prioritized": env.prioritized, **budget(profile, cell.env),
+                  **({"conv": default_conv(cell.arch, device)} if applies("conv", cell.arch) else {}),
                   "precision": default_precision(cell.arch, device)}
         given = {k: v for k, v in overrides.items() if v is not None}
-        if given.get("batch_size", values["batch_size"]) < BF16_MIN_BATCH:
+        if given.get("batch_size", cls.batch_size) < BF16_MIN_BATCH:
             values["precision"] = "fp32"   # bf16 would not apply to these batches
-        unknown = set(given) - set(values)
+        cell_keys = {f.name for f in dataclasses.fields(Cell)} | {"profile"}
+        unknown = {k for k in given if k in cell_keys or k not in {f.name for f in dataclasses.fields(cls)}
+                   or not applies(k, cell.arch)}
         if unknown:
             only = {frozenset({"attention"}): " (attention applies to dmap only)",
                     frozenset({"conv"}): f" (conv applies to {', '.join(ENCODER_ARCHS)} only)"
@@ -1871,13 +1871,9 @@ class TrainConfig:
     def cell(self):
         return Cell(self.env, self.arch, self.sigma, self.seed)
 
-    @property
-    def sac_hparams(self):
-        return {k: getattr(self, k) for k in SAC_HPARAMS}
-
     def as_dict(self):
-        """config.json: the keys that apply to this arch (no None)."""
-        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+        """config.json: the keys that apply to this arch."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None and applies(k, self.arch)}
 
     @classmethod
     def options(cls):
@@ -1888,6 +1884,15 @@ class TrainConfig:
                 kind = click.Choice(f.metadata["choices"]) if f.metadata["choices"] else f.metadata["type"]
                 out.append(click.option(flag(f.name), type=kind, help=f.metadata["help"]))
         return out
+
+
+SAC_KEYS = ("gamma", "batch_size", "lr", "tau", "initial_alpha", "critic_loss", "per_priority", "per_weights",
+            "adam_eps", "time_limit")
+
+
+def sac_hparams(cfg=TrainConfig):
+    """SAC's hyperparameters of a cell's config, or TrainConfig's defaults (benchmarks, tests)."""
+    return {k: getattr(cfg, k) for k in SAC_KEYS}
 
 
 CONFIG_TYPES = {"int": (int,), "float": (int, float), "str": (str,), "bool": (bool,)}
@@ -2590,7 +2595,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     store, log, checkpoint."""
     device = _started(cfg, device, threads)
     rng = np.random.default_rng(cfg.seed)
-    sac = SAC(cfg.arch, cfg.env, device, cfg.sac_hparams, **net_options(cfg.as_dict()))
+    sac = SAC(cfg.arch, cfg.env, sac_hparams(cfg), device, **net_options(cfg.as_dict()))
     replay = Replay(cfg.env, cfg.num_envs, cfg.buffer_size, cfg.prioritized, device, cfg.per_weights)
     history = "history" in sac.actor.inputs + sac.critic.inputs
     n_a, n_envs = ENV[cfg.env].dims[1], cfg.num_envs
@@ -3071,8 +3076,8 @@ def _train_cpu_s(cell, profile, measured=None):
     if measured and (cell.env, cell.arch) in measured:
         return measured[cell.env, cell.arch]
     if ARCH[cell.arch].phase2:
-        rma = RMA_PROFILES[profile]
-        return rma["rma_rounds"] * rma["rma_episodes"] * rma["rma_max_steps"] * (EST_STEP_S + 0.003)
+        cfg = TrainConfig.for_cell(cell, profile)
+        return cfg.rma_rounds * cfg.rma_episodes * cfg.rma_max_steps * (EST_STEP_S + 0.003)
     update_s = _update_s(cell.arch, cell.env)
     if default_precision(cell.arch) == "bf16":
         update_s /= ARCH[cell.arch].bf16_speedup
@@ -4425,15 +4430,15 @@ def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"
     and, for the TCN adapter, RMA phase 2's fit (forward + backward, batch rma_batch_size)."""
     lines = []
     for env_name, arch in cases:
-        sacs = {conv: SAC(arch, env_name, conv=conv) for conv in CONVS}
+        sacs = {conv: SAC(arch, env_name, sac_hparams(), conv=conv) for conv in CONVS}
         sacs["banded"].actor.load_state_dict(sacs["conv1d"].actor.state_dict())
-        batch = random_batch(env_name, SAC_HPARAMS["batch_size"])
+        batch = random_batch(env_name, TrainConfig.batch_size)
         paths = {"update": {c: functools.partial(sac.update, batch) for c, sac in sacs.items()}}
         for path, b in (("acting", PROFILES[DEFAULT_PROFILE]["num_envs"]), ("eval", EVAL_BATCH)):
             obs = random_batch(env_name, b)["obs"]
             paths[path] = {c: functools.partial(torch.no_grad()(sac.actor), obs) for c, sac in sacs.items()}
         if arch == "tcn":   # the RMA adapter is this encoder; phase 2 fits it on small batches
-            history = random_batch(env_name, RMA_HPARAMS["rma_batch_size"])["obs"]["history"]
+            history = random_batch(env_name, TrainConfig.rma_batch_size)["obs"]["history"]
             paths["rma fit"] = {c: (lambda enc=sac.actor.encoder: enc(history).sum().backward())
                                 for c, sac in sacs.items()}
         for path, fns in paths.items():
@@ -4448,7 +4453,8 @@ def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"
 def update_in_fresh_process(env_name, arch, malloc_defaults, n=40):
     """(updates/s, page faults per update) of n SAC updates in a new process."""
     code = ("import json, resource, time, torch, dmap; dmap.init_process(); torch.set_num_threads(1); "
-            f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}); s.update(b); "
+            f"b = dmap.random_batch({env_name!r}, 256); s = dmap.SAC({arch!r}, {env_name!r}, dmap.sac_hparams()); "
+            "s.update(b); "
             "f, t = resource.getrusage(resource.RUSAGE_SELF).ru_minflt, time.perf_counter(); "
             f"[s.update(b) for _ in range({n})]; "
             f"print(json.dumps([{n} / (time.perf_counter() - t), "
@@ -4504,7 +4510,7 @@ def bench_joint_controllers(env_name="ant", batch_size=256):
 def bench_mlp_bf16(env_name="hopper", batch_size=256):
     """The Oracle's twin critics and actor MLP, forward + backward, fp32 against bf16 autocast
     (interleaved): whether bf16 pays beyond the encoders (the bench decides)."""
-    sac, batch = SAC("oracle", env_name), random_batch(env_name, batch_size)
+    sac, batch = SAC("oracle", env_name, sac_hparams()), random_batch(env_name, batch_size)
 
     def critic(bf16):
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
@@ -4531,7 +4537,7 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
     for env_name in envs:
         batch = random_batch(env_name, batch_size)
         for arch in ARCH_NETS:
-            sac = SAC(arch, env_name)
+            sac = SAC(arch, env_name, sac_hparams())
             with FlopCounterMode(display=False) as counter:
                 sac.update(batch)
             flops = counter.get_total_flops()
@@ -4542,7 +4548,7 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
                          f"{kernel_s / profiled_s:4.0%} of the time in matmul/conv kernels, which run at "
                          f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
             if arch in ENCODER_ARCHS and native_bf16():
-                bf16 = SAC(arch, env_name, precision="bf16")
+                bf16 = SAC(arch, env_name, sac_hparams(), precision="bf16")
                 r = _interleaved({"fp32": lambda: sac.update(batch), "bf16": lambda: bf16.update(batch)})
                 lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
                              f"{r['bf16'] / r['fp32']:.2f}x fp32 ({r['fp32']:.1f}/s; interleaved rounds, "
@@ -4579,9 +4585,9 @@ def bench_train(steps=3000, learning_starts=1000):
     except ImportError:
         return lines + ["stable-baselines3 is not installed (pip install stable-baselines3): no SB3 comparison"]
     for utd in (1.0, 0.1):
-        model = SB3SAC("MlpPolicy", gym.make(ENV["hopper"].gym_id, sigma=0.1), learning_rate=SAC_HPARAMS["lr"],
+        model = SB3SAC("MlpPolicy", gym.make(ENV["hopper"].gym_id, sigma=0.1), learning_rate=TrainConfig.lr,
                        buffer_size=ENV["hopper"].replay_size, learning_starts=learning_starts,
-                       batch_size=SAC_HPARAMS["batch_size"], tau=SAC_HPARAMS["tau"], gamma=SAC_HPARAMS["gamma"],
+                       batch_size=TrainConfig.batch_size, tau=TrainConfig.tau, gamma=TrainConfig.gamma,
                        train_freq=round(1 / utd), gradient_steps=1, policy_kwargs={"net_arch": [256, 256]},
                        seed=0, device="cpu")
         t0 = time.perf_counter()
@@ -4594,8 +4600,8 @@ def bench_train(steps=3000, learning_starts=1000):
                        f"{ours['simple', utd, False, 'fp32', None] / rate:.2f}x")
         lines.append(f"train hopper SB3  simple UTD {utd:<4} {rate:6.0f} env steps/s; {versus}")
     # At UTD 1 the update is most of a step, so its ratio roughly bounds the whole run's ratio.
-    sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=SAC_HPARAMS["batch_size"])) * 20
-    sac, batch = SAC("simple", "hopper"), random_batch("hopper", SAC_HPARAMS["batch_size"])
+    sb3_rate = _timed(lambda: model.train(gradient_steps=20, batch_size=TrainConfig.batch_size)) * 20
+    sac, batch = SAC("simple", "hopper", sac_hparams()), random_batch("hopper", TrainConfig.batch_size)
     ours_rate = _timed(lambda: sac.update(batch))
     lines.append(f"update alone, hopper simple: ours SAC.update {ours_rate:.0f}/s (ready batch), SB3 train() "
                  f"{sb3_rate:.0f}/s (with its uniform sampling) -> {ours_rate / sb3_rate:.2f}x")

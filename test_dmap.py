@@ -709,7 +709,7 @@ def test_the_bf16_encoder_is_within_one_percent_of_fp32(arch):
 
 def test_huber_loss_and_priorities_are_rllibs():
     """Hand-computed: twin TDs (0.5, -3) and (2, 0.25) -> Huber 0.125, 2.5 | 1.5, 0.03125."""
-    sac = dmap.SAC("simple", "hopper")
+    sac = dmap.SAC("simple", "hopper", dmap.sac_hparams())
     q = torch.tensor([[1.5, 2.0], [-2.0, 1.25]])                       # (twin, B)
     target = torch.tensor([1.0, 0.0]) + torch.tensor([0.0, 1.0])        # q - target: [[0.5, 1], [-3, 0.25]]
     class Fixed(torch.nn.Module):
@@ -734,7 +734,7 @@ def test_huber_loss_and_priorities_are_rllibs():
     loss, priority = sac.critic_loss(batch)
     assert float(loss) == pytest.approx((np.array([[0.5, 1.0], [-3.0, 0.25]]) ** 2).mean(1).sum())
     torch.testing.assert_close(priority, torch.tensor([3.0, 1.0]))
-    assert dmap.SAC("simple", "hopper").actor_opt.defaults["eps"] == 1e-7
+    assert dmap.SAC("simple", "hopper", dmap.sac_hparams()).actor_opt.defaults["eps"] == 1e-7
 
 
 def test_each_joint_controller_reads_only_its_own_encoding():
@@ -786,7 +786,7 @@ def test_one_forward_call_serves_a_batch(arch):
 @pytest.mark.parametrize("arch", list(dmap.ARCH_NETS))
 def test_sac_losses_reach_every_parameter(arch):
     torch.manual_seed(0)
-    sac = dmap.SAC(arch, "walker")
+    sac = dmap.SAC(arch, "walker", dmap.sac_hparams())
     batch = dmap.random_batch("walker", 32, generator=torch.Generator().manual_seed(1))
     critic_loss, td = sac.critic_loss(batch)
     critic_loss.backward()
@@ -802,7 +802,7 @@ def test_sac_losses_reach_every_parameter(arch):
 
 def test_sac_update_moves_target_by_tau():
     torch.manual_seed(0)
-    sac = dmap.SAC("simple", "hopper")
+    sac = dmap.SAC("simple", "hopper", dmap.sac_hparams())
     target_before = [p.clone() for p in sac.critic_target.parameters()]
     batch = dmap.random_batch("hopper", 64)
     losses, _ = sac.update(batch)
