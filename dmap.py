@@ -1177,8 +1177,6 @@ def precision_reason(arch, precision, device_type):
     """Why a run has this precision, for its log line."""
     if not ARCH[arch].encoder:
         return "no history encoder to run in bf16"
-    if ARCH[arch].phase2 and precision == "fp32":
-        return f"phase 2's batches (rma_batch_size) are below bf16's {BF16_MIN_BATCH}"
     native = native_bf16(device_type)
     if precision == "bf16":
         return "native bf16 on this " + device_type if native else "asked for, but emulated on this " + device_type
@@ -1832,9 +1830,8 @@ class TrainConfig:
         given = {k: v for k, v in overrides.items() if v is not None}
         if given.get("batch_size", cls.batch_size) < BF16_MIN_BATCH:
             values["precision"] = "fp32"   # bf16 would not apply to these batches
-        cell_keys = {f.name for f in dataclasses.fields(Cell)} | {"profile"}
-        unknown = {k for k in given if k in cell_keys or k not in {f.name for f in dataclasses.fields(cls)}
-                   or not applies(k, cell.arch)}
+        settable = {f.name for f in dataclasses.fields(cls)} - {f.name for f in dataclasses.fields(Cell)} - {"profile"}
+        unknown = {k for k in given if k not in settable or not applies(k, cell.arch)}
         if unknown:
             only = {frozenset({"attention"}): " (attention applies to dmap only)",
                     frozenset({"conv"}): f" (conv applies to {', '.join(ENCODER_ARCHS)} only)"
@@ -2156,8 +2153,7 @@ class Artifacts:
                 stored = _torch_load(d / self.CHECKPOINT)["config"]
             else:
                 return {}
-            applies = TrainConfig.for_cell(cell).as_dict()   # conv: the encoder archs only
-            return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if k in applies}
+            return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if applies(k, cell.arch)}
         return {}
 
     def retrain(self, cfg):
