@@ -257,10 +257,11 @@ def _state_names(joints, contacts):
 @dataclasses.dataclass(frozen=True)
 class EnvSpec:
     """One body of the paper (its Section 4.1): everything the file decides per body. Adding a body
-    is one record in ENV plus its two classes (a MorphRobot and a MorphEnv, below)."""
+    is one record in ENV; its robot and env classes are built from the record (morph_env_class)."""
     label: str
     key: int                 # fixed for good: the spawn key of its test bodies, so records may be reordered
-    stock_id: str            # the stock PyBullet env whose robot and reward it perturbs
+    stock: str               # the stock PyBullet robot (robot_locomotors.<stock>), perturbed, with its
+                             # env <stock>BulletEnv and that env's reward
     gym_id: str              # ours, registered with gymnasium
     xml: str                 # the stock MJCF, in pybullet_data
     # The perturbation parameters p, each (name, kind, geoms). "thickness" scales the
@@ -272,6 +273,12 @@ class EnvSpec:
     action_names: tuple      # = the joints, in the action vector's order
     replay_size: int = 300_000
     prioritized: bool = True  # PER, as the paper has it for all but the Ant
+    # Walker and Hopper: the episode ends when the torso falls below 0.64 x its start height (0.8
+    # for the stock body, the stock rule) or pitches past 1 rad (the authors' code)
+    upright: bool = False
+    # (parameters, floor, from sigma): sampled p of these parameters clipped from below at `floor`
+    # for training sigmas >= `from sigma` (Half Cheetah, paper Appendix A.3)
+    floor: tuple = ()
     # {profile: env steps} where this body needs more than the profile's to leave the standing
     # phase, at the profile's UTD (chosen from training curves: the README's pilots of the σ = 0.3 row)
     env_steps: dict = dataclasses.field(default_factory=dict)
@@ -279,6 +286,11 @@ class EnvSpec:
     @property
     def names(self):
         return tuple(name for name, _, _ in self.morphology)
+
+    @property
+    def stock_id(self):
+        """The stock gymnasium id: the unperturbed body our p = 0 replays."""
+        return f"{self.stock}BulletEnv-v0"
 
     @property
     def dims(self):
@@ -294,7 +306,7 @@ _WALKER_JOINTS = ("thigh", "leg", "foot", "thigh_left", "leg_left", "foot_left")
 # +x: front_right is at (-0.2, +0.2), rear left; left_back rear right; right_back front right.
 ENV = {
     "ant": EnvSpec(
-        "Ant", 0, "AntBulletEnv-v0", "dmap/AntMorph-v0", "ant.xml", (
+        "Ant", 0, "Ant", "dmap/AntMorph-v0", "ant.xml", (
             ("torso_thickness", "thickness", ("torso_geom",)),
             ("front_left_leg_thickness", "thickness", ("aux_1_geom", "left_leg_geom", "left_ankle_geom")),
             ("front_right_leg_thickness", "thickness", ("aux_2_geom", "right_leg_geom", "right_ankle_geom")),
@@ -309,7 +321,7 @@ ENV = {
                                       "back_left_foot_contact", "back_right_foot_contact")),
         _ANT_JOINTS, replay_size=1_000_000, prioritized=False),
     "half_cheetah": EnvSpec(
-        "Half Cheetah", 1, "HalfCheetahBulletEnv-v0", "dmap/HalfCheetahMorph-v0", "half_cheetah.xml", (
+        "Half Cheetah", 1, "HalfCheetah", "dmap/HalfCheetahMorph-v0", "half_cheetah.xml", (
             ("head_thickness", "thickness", ("head",)),
             ("torso_thickness", "thickness", ("torso",)),
             ("back_leg_thickness", "thickness", ("bthigh", "bshin", "bfoot")),
@@ -319,9 +331,11 @@ ENV = {
             ("front_leg_length", "length", ("fthigh", "fshin", "ffoot")),
         ), _state_names(_CHEETAH_JOINTS, tuple(f"{part}_contact" for part in
                                                ("ffoot", "fshin", "fthigh", "bfoot", "bshin", "bthigh"))),
-        _CHEETAH_JOINTS),
+        _CHEETAH_JOINTS,
+        # very light limbs at sigma >= 0.5 let the simulator "fly" (paper Appendix A.3)
+        floor=(("back_leg_thickness", "front_leg_thickness", "back_leg_length", "front_leg_length"), -0.3, 0.5)),
     "walker": EnvSpec(  # one parameter drives the left and the right limb alike
-        "Walker", 2, "Walker2DBulletEnv-v0", "dmap/WalkerMorph-v0", "walker2d.xml", (
+        "Walker", 2, "Walker2D", "dmap/WalkerMorph-v0", "walker2d.xml", (
             ("torso_thickness", "thickness", ("torso_geom",)),
             ("leg_thickness", "thickness", ("thigh_geom", "leg_geom", "thigh_left_geom", "leg_left_geom")),
             ("foot_thickness", "thickness", ("foot_geom", "foot_left_geom")),
@@ -330,20 +344,17 @@ ENV = {
         ), _state_names(_WALKER_JOINTS, ("foot_contact", "foot_left_contact")), _WALKER_JOINTS,
         # Simple at 1 M stands (training speed ~0 from 200 k on); 2 M: the most a DMAP cell fits in
         # 6 h of one core with native bf16, by the cost model (alone on the core)
-        env_steps={"medium": 2_000_000}),
+        upright=True, env_steps={"medium": 2_000_000}),
     "hopper": EnvSpec(
-        "Hopper", 3, "HopperBulletEnv-v0", "dmap/HopperMorph-v0", "hopper.xml", (
+        "Hopper", 3, "Hopper", "dmap/HopperMorph-v0", "hopper.xml", (
             ("torso_thickness", "thickness", ("torso_geom",)),
             ("leg_thickness", "thickness", ("thigh_geom", "leg_geom")),
             ("foot_thickness", "thickness", ("foot_geom",)),
             ("leg_length", "length", ("thigh_geom", "leg_geom")),
             ("foot_length", "length", ("foot_geom",)),
-        ), _state_names(("thigh", "leg", "foot"), ("foot_contact",)), ("thigh", "leg", "foot")),
+        ), _state_names(("thigh", "leg", "foot"), ("foot_contact",)), ("thigh", "leg", "foot"), upright=True),
 }
 ENV_NAMES = tuple(ENV)
-# HalfCheetah at sigma >= 0.5: very light limbs let the simulator "fly" (paper Appendix A.3).
-CHEETAH_LIMB_FLOOR, CHEETAH_CLIP_FROM_SIGMA = -0.3, 0.5
-CHEETAH_LIMBS = ("back_leg_thickness", "front_leg_thickness", "back_leg_length", "front_leg_length")
 LENGTH_FLOOR = 0.01  # p = -1 on a length leaves a 1 % stub: an amputated limb, a valid body
 
 
@@ -376,12 +387,13 @@ def check_morphology(env_name, p):
 
 
 def sample_morphology(env_name, sigma, rng, n=None):
-    """Uniform in [-sigma, sigma] per parameter; HalfCheetah limbs clipped at -0.3 for sigma >= 0.5."""
-    size = len(ENV[env_name].names) if n is None else (n, len(ENV[env_name].names))
-    p = rng.uniform(-sigma, sigma, size=size)
-    if env_name == "half_cheetah" and sigma >= CHEETAH_CLIP_FROM_SIGMA:
-        limbs = [ENV[env_name].names.index(name) for name in CHEETAH_LIMBS]
-        p[..., limbs] = np.maximum(p[..., limbs], CHEETAH_LIMB_FLOOR)
+    """Uniform in [-sigma, sigma] per parameter, then the record's floor (HalfCheetah's limbs at
+    -0.3 for sigma >= 0.5)."""
+    spec = ENV[env_name]
+    p = rng.uniform(-sigma, sigma, size=len(spec.names) if n is None else (n, len(spec.names)))
+    if spec.floor and sigma >= spec.floor[2]:
+        limbs = [spec.names.index(name) for name in spec.floor[0]]
+        p[..., limbs] = np.maximum(p[..., limbs], spec.floor[1])
     return p
 
 
@@ -553,7 +565,7 @@ def _mjcf_file(text):
 class MorphRobot:
     """Mixin over a stock robot: `xml` is the body to load at the next reset."""
     xml = None
-    walker_termination = False
+    upright = False   # its record's rule
 
     def __init__(self):
         super().__init__()
@@ -570,27 +582,9 @@ class MorphRobot:
             return super().reset(bullet_client)
 
     def alive_bonus(self, z, pitch):
-        # Walker and Hopper: end when the torso falls below 0.64 x its start height (0.8 for
-        # the stock body, the stock rule) or pitches past 1 rad (the authors' code).
-        if self.walker_termination:
+        if self.upright:   # relative to the perturbed body's own start height
             return +1 if z > 0.64 * self.initial_z and abs(pitch) < 1.0 else -1
         return super().alive_bonus(z, pitch)
-
-
-class AntMorphRobot(MorphRobot, stock_robots.Ant):
-    pass
-
-
-class HalfCheetahMorphRobot(MorphRobot, stock_robots.HalfCheetah):
-    pass
-
-
-class WalkerMorphRobot(MorphRobot, stock_robots.Walker2D):
-    walker_termination = True
-
-
-class HopperMorphRobot(MorphRobot, stock_robots.Hopper):
-    walker_termination = True
 
 
 class MorphEnv:
@@ -671,25 +665,17 @@ class MorphEnv:
         return state.astype(np.float32)
 
 
-class AntMorphEnv(MorphEnv, stock_envs.AntBulletEnv):
-    env_name, robot_class = "ant", AntMorphRobot
+def morph_env_class(env_name):
+    """The env class of a record: MorphEnv over the stock <stock>BulletEnv, its robot a MorphRobot
+    over the stock robot, named after the record (half_cheetah: HalfCheetahMorphEnv)."""
+    spec, title = ENV[env_name], "".join(word.title() for word in env_name.split("_"))
+    robot = type(f"{title}MorphRobot", (MorphRobot, getattr(stock_robots, spec.stock)),
+                 {"upright": spec.upright, "__module__": __name__})
+    return type(f"{title}MorphEnv", (MorphEnv, getattr(stock_envs, f"{spec.stock}BulletEnv")),
+                {"env_name": env_name, "robot_class": robot, "__module__": __name__})
 
 
-class HalfCheetahMorphEnv(MorphEnv, stock_envs.HalfCheetahBulletEnv):
-    env_name, robot_class = "half_cheetah", HalfCheetahMorphRobot
-
-
-class WalkerMorphEnv(MorphEnv, stock_envs.Walker2DBulletEnv):
-    env_name, robot_class = "walker", WalkerMorphRobot
-
-
-class HopperMorphEnv(MorphEnv, stock_envs.HopperBulletEnv):
-    env_name, robot_class = "hopper", HopperMorphRobot
-
-
-# Every MorphEnv subclass names its record; each is registered under its record's gym_id.
-ENV_CLASSES = {cls.env_name: cls for cls in MorphEnv.__subclasses__()}
-assert set(ENV_CLASSES) == set(ENV), "each ENV record needs its MorphEnv subclass, and each subclass a record"
+ENV_CLASSES = {name: morph_env_class(name) for name in ENV}
 for _name, _cls in ENV_CLASSES.items():
     if ENV[_name].gym_id not in gym.registry:
         gym.register(ENV[_name].gym_id, entry_point=_cls, max_episode_steps=MAX_EPISODE_STEPS,

@@ -82,6 +82,21 @@ def test_every_body_and_arch_is_one_record_that_every_table_reads():
         dmap.check_trainable("dmap-ne")
 
 
+def test_a_new_body_is_one_record(monkeypatch):
+    """A record over a stock robot is a working env: its classes, sampling, floor and rule follow."""
+    spec = dataclasses.replace(dmap.ENV["half_cheetah"], label="Cheetah B", key=len(dmap.ENV),
+                               gym_id="dmap/CheetahB-v0", upright=True)
+    monkeypatch.setitem(dmap.ENV, "cheetah_b", spec)
+    cls = dmap.morph_env_class("cheetah_b")
+    assert cls.__name__ == "CheetahBMorphEnv" and cls.robot_class.upright
+    assert dmap.ENV_CLASSES["walker"].__name__ == "WalkerMorphEnv" and not dmap.ENV_CLASSES["ant"].robot_class.upright
+    env = cls(sigma=0.7)
+    obs, info = env.reset(seed=3)
+    limbs = [spec.names.index(n) for n in spec.floor[0]]
+    assert obs.shape == (spec.dims[0],) and info["morphology"][limbs].min() >= -0.3
+    assert env.step(np.zeros(spec.dims[1], np.float32))[4]["morphology"].shape == (spec.dims[2],)
+
+
 # ---------------------------------------------------------------------------------------------
 # 2-3. I/O helpers, morphology and environments
 # ---------------------------------------------------------------------------------------------
@@ -188,7 +203,7 @@ def test_sampling_range_variety_and_seeding(env_name):
         ps = np.array(ps)
         assert np.all(np.abs(ps) <= sigma) and len({tuple(p) for p in ps}) == len(ps)
         if env_name == "half_cheetah" and sigma >= 0.5:
-            limbs = [dmap.ENV[env_name].names.index(n) for n in dmap.CHEETAH_LIMBS]
+            limbs = [dmap.ENV[env_name].names.index(n) for n in dmap.ENV[env_name].floor[0]]
             assert ps[:, limbs].min() >= -0.3
         again = gym.make(dmap.ENV[env_name].gym_id, sigma=sigma)
         qs = [again.reset(seed=5 if i == 0 else None)[1]["morphology"] for i in range(8)]
@@ -199,7 +214,7 @@ def test_cheetah_clip_only_from_sigma_05():
     rng = np.random.default_rng(0)
     low = dmap.sample_morphology("half_cheetah", 0.3, rng, n=2000)
     high = dmap.sample_morphology("half_cheetah", 0.7, rng, n=2000)
-    limbs = [dmap.ENV["half_cheetah"].names.index(n) for n in dmap.CHEETAH_LIMBS]
+    limbs = [dmap.ENV["half_cheetah"].names.index(n) for n in dmap.ENV["half_cheetah"].floor[0]]
     others = [i for i in range(7) if i not in limbs]
     assert low.min() < -0.29 and high[:, limbs].min() == -0.3 and high[:, others].min() < -0.6
 
