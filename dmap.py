@@ -28,6 +28,7 @@ import signal
 import subprocess
 import sys
 import tempfile
+import textwrap
 import time
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -3903,6 +3904,12 @@ def legend(ax, **kw):
         ax.legend(**kw)
 
 
+def say_if_empty(ax, why="not trained or not evaluated yet"):
+    """A panel with nothing drawn says why, rather than show empty axes."""
+    if not ax.has_data():
+        ax.text(0.5, 0.5, why, ha="center", va="center", transform=ax.transAxes, color="0.4")
+
+
 def _trained(ctx, env_name, arch, sigma):
     """{seed: cell dir} of the asked seeds trained with ctx's profile; the others are missing."""
     found, missing = {}, []
@@ -3913,11 +3920,20 @@ def _trained(ctx, env_name, arch, sigma):
     return found, missing
 
 
-def _require(missing, what):
+def _require(missing, what, ctx=None, fig=None):
+    """Raise MissingCells naming what is missing. With --partial (ctx["partial"]) a figure that drew
+    something is kept with its gaps: a footnote names every missing cell, and ctx["gaps"] too."""
     missing = list(dict.fromkeys(missing))   # an RMA cell's Oracle may be asked for twice
-    if missing:
-        shown = ", ".join(missing[:6]) + (f" and {len(missing) - 6} more" if len(missing) > 6 else "")
-        raise MissingCells(f"{what}: missing {shown} (python dmap.py reproduce --train ... fills them)")
+    if not missing:
+        return
+    if fig is not None and ctx.get("partial") and any(ax.has_data() for ax in fig.axes):
+        cells = list(dict.fromkeys(m.split(" (")[0] for m in missing))   # a cell once, whatever it lacks
+        ctx["gaps"][what] = cells
+        note = f"Not drawn, not trained or not evaluated yet ({len(cells)}): " + ", ".join(cells)
+        fig.text(0.0, 0.0, "\n".join(textwrap.wrap(note, 150)), fontsize=6, color="0.35", va="top")
+        return
+    shown = ", ".join(missing[:6]) + (f" and {len(missing) - 6} more" if len(missing) > 6 else "")
+    raise MissingCells(f"{what}: missing {shown} (python dmap.py reproduce --train ... fills them)")
 
 
 def _per_body(ctx, env_name, arch, sigma, test_sigma, missing, field="returns"):
@@ -3939,7 +3955,7 @@ def fig_curves(ctx):
     missing = []
     for row, (e, sigma) in enumerate(pairs):
         for col, (archs, column) in enumerate(panels):
-            ax = axes[row, col]
+            ax, older = axes[row, col], False
             for arch in archs:
                 cells, lost = _trained(ctx, e, arch, sigma)
                 missing += lost if col < 2 else []
@@ -3947,6 +3963,7 @@ def fig_curves(ctx):
                     continue
                 curves = [read_curve(Artifacts.files(d).curve) for d in cells.values()]
                 if any(column not in c.dtype.names for c in curves):   # trained before speeds were kept
+                    older = True
                     continue
                 n = min(len(c) for c in curves)
                 y = np.array([c[column][:n] for c in curves])
@@ -3956,16 +3973,15 @@ def fig_curves(ctx):
                 ax.fill_between(x, mean - sem, mean + sem, color=ARCH[arch].color, alpha=0.25, lw=0)
             ax.set(title=f"{ENV[e].label}, σ = {sigma}", xlabel="env steps",
                    ylabel="training return" if column == "train_return" else "forward speed (m/s)")
-            if not ax.lines:
-                ax.text(0.5, 0.5, f"no {column} in these curve.csv files\n(trained before it was recorded)",
-                        ha="center", va="center", transform=ax.transAxes, color="0.4")
+            say_if_empty(ax, f"no {column} in these curve.csv files\n(trained before it was recorded)" if older
+                         else "not trained yet")
             if column == "train_speed":   # headroom: a legend anywhere else hides the late speeds
                 low, high = ax.get_ylim()
                 ax.set_ylim(low, high + 0.3 * (high - low))
                 legend(ax, loc="upper right", ncol=2)
             else:
                 legend(ax, loc="best")
-    _require(missing, "learning curves")
+    _require(missing, "learning curves", ctx, fig)
     fig.suptitle(f"Learning curves, mean ± SEM over {len(ctx['seeds'])} seed(s), profile {ctx['profile']}")
     return fig
 
@@ -4019,10 +4035,12 @@ def fig_intensity(ctx):
                     axis.plot(grid, sigmoid(grid, *params), color=ARCH[arch].color, label=ARCH[arch].label)
         ax.set(title=f"{ENV[e].label}, trained σ = {sigma}", ylabel="return")
         ax_speed.set(xlabel="perturbation ||p||", ylabel="forward speed (m/s)")
+        say_if_empty(ax)
+        say_if_empty(ax_speed)
         ax_speed.axhline(STANDING_SPEED, color="k", lw=0.6, ls=":")
         legend(ax)
         legend(ax_speed)
-    _require(missing, "reward vs perturbation intensity")
+    _require(missing, "reward vs perturbation intensity", ctx, fig)
     return fig
 
 
@@ -4068,11 +4086,12 @@ def fig_normalised(ctx):
             for body, label in zip(parts["bodies"], labels):
                 body.set_color(ARCH["dmap" if label.startswith("DMAP") else "tcn"].color)
             ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=6)
+        say_if_empty(ax)
         ax.axhline(1.0, color="k", lw=0.6, ls="--")
-        ax.set(title=f"{ENV[e].label}, trained σ = {sigma}\n({clipped} of {n} ratios clipped to "
-                     f"[{NORMALISED_CLIP[0]:g}, {NORMALISED_CLIP[1]:g}]; {dropped} bodies with Oracle <= 0 left out)",
-               ylabel="return / Oracle return")
-    _require(missing, "Oracle-normalised rewards")
+        counts = (f"\n{clipped} of {n} ratios clipped to [{NORMALISED_CLIP[0]:g}, {NORMALISED_CLIP[1]:g}]"
+                  f"\n{dropped} bodies with Oracle <= 0 left out") if data else ""
+        ax.set(title=f"{ENV[e].label}, trained σ = {sigma}{counts}", ylabel="return / Oracle return")
+    _require(missing, "Oracle-normalised rewards", ctx, fig)
     return fig
 
 
@@ -4954,9 +4973,12 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
 @click.option("--sweep-points", type=click.IntRange(2, 21), default=6, show_default=True)
 @click.option("--out", type=click.Path(file_okay=False), help="Default: <artifacts>/figures.")
 @click.option("--strict", is_flag=True, help="Fail when a figure that needs Ant cells (limb_sweep) cannot be built.")
+@click.option("--partial", is_flag=True, help="Draw curves, intensity and normalised from the cells there are, "
+              "each missing cell named in a footnote (while a grid is being trained); without it such a "
+              "figure is not written.")
 @ARTIFACTS_OPTION
 def figures(which, profile, envs, sigmas, seeds, n_bodies, analysis_bodies, episode_steps, sweep_points, out, strict,
-            artifacts):
+            partial, artifacts):
     """Build the paper's figures (PNG + PDF) from the cached cells; lists what is missing.
 
     Example: python dmap.py figures --envs hopper --sigmas 0.3 --seeds 0-2 --which curves,attention
@@ -4964,7 +4986,7 @@ def figures(which, profile, envs, sigmas, seeds, n_bodies, analysis_bodies, epis
     ctx = {"artifacts": Artifacts(check_artifacts(artifacts)), "profile": profile, "envs": _list(envs, str, ENV_NAMES, "env"),
            "sigmas": _list(sigmas, float, SIGMAS_TRAIN, "sigma"), "seeds": _list(seeds, int, what="seed"),
            "n_bodies": n_bodies, "analysis_bodies": analysis_bodies, "episode_steps": episode_steps,
-           "sweep_points": sweep_points, "log": click.echo}
+           "sweep_points": sweep_points, "log": click.echo, "partial": partial, "gaps": {}}
     out = Path(out or Path(artifacts) / "figures")
     torch.set_num_threads(1)
     failed, names = [], _list(which, str, FIGURES, "figure")
@@ -4973,7 +4995,9 @@ def figures(which, profile, envs, sigmas, seeds, n_bodies, analysis_bodies, epis
         click.echo(f"[{i}/{len(names)}] {name}: building ...")
         try:
             save_figure(FIGURE_FUNCS[name](ctx), out, name)
-            click.echo(f"[{i}/{len(names)}] {name}: wrote {out / name}.png and .pdf ({time.perf_counter() - t0:.0f} s)")
+            gaps = "".join(f", {len(cells)} cells missing ({what}: named in its footnote)" for what, cells in ctx["gaps"].items())
+            ctx["gaps"].clear()
+            click.echo(f"[{i}/{len(names)}] {name}: wrote {out / name}.png and .pdf ({time.perf_counter() - t0:.0f} s){gaps}")
         except MissingCells as e:
             if name in NEEDS_ANT and not strict:
                 click.echo(f"[{i}/{len(names)}] {name}: skipped, it needs Ant cells: {e} (--strict makes this an error)")

@@ -2028,6 +2028,22 @@ def test_a_figure_with_missing_cells_says_which_and_the_others_build(tmp_path):
     assert (tmp_path / "figures" / "bodies.png").exists() and not (tmp_path / "figures" / "curves.png").exists()
 
 
+def test_partial_draws_the_cells_there_are_and_names_the_missing_ones(figure_grid, tmp_path):
+    """Hopper has every arch, Ant only DMAP: --partial writes the figures and names Ant's gaps."""
+    args = ["figures", "--which", "curves,intensity", "--profile", "smoke", "--envs", "hopper,ant", "--seeds", "0",
+            "--bodies", "3", "--out", str(tmp_path), "--artifacts", str(figure_grid)]
+    assert run_cli(*args).returncode != 0 and not (tmp_path / "curves.png").exists()
+    out = run_cli(*args, "--partial")
+    assert out.returncode == 0, out.stderr
+    assert "curves: wrote" in out.stdout and "3 cells missing (learning curves" in out.stdout   # ant simple, oracle, tcn
+    assert "intensity: wrote" in out.stdout and "2 cells missing (reward vs perturbation" in out.stdout   # ant oracle, tcn
+    ctx = {"artifacts": dmap.Artifacts(figure_grid), "profile": "smoke", "envs": ["hopper", "ant"], "sigmas": [0.3],
+           "seeds": [0], "partial": True, "gaps": {}}
+    fig = dmap.fig_curves(ctx)
+    assert ctx["gaps"] == {"learning curves": [f"ant/{a}/sigma0.3/seed0" for a in ("simple", "oracle", "tcn")]}
+    assert any("ant/oracle/sigma0.3/seed0" in text.get_text() for text in fig.texts)
+
+
 def test_normalised_rewards_split_iid_ood_as_the_paper_and_drop_negative_oracles():
     assert dmap.split_tests(0.3) == {"IID": [0.1, 0.3], "OOD": [0.5, 0.7]}   # IID: test σ <= train σ
     ratios, dropped = dmap.oracle_ratios([500.0, -300.0, 200.0, 10.0], [1000.0, -100.0, 0.0, 20.0])
