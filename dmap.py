@@ -3928,7 +3928,7 @@ def _require(missing, what, ctx=None, fig=None):
         return
     if fig is not None and ctx.get("partial") and any(ax.has_data() for ax in fig.axes):
         cells = list(dict.fromkeys(m.split(" (")[0] for m in missing))   # a cell once, whatever it lacks
-        ctx["gaps"][what] = cells
+        ctx.setdefault("gaps", {})[what] = cells
         note = f"Not drawn, not trained or not evaluated yet ({len(cells)}): " + ", ".join(cells)
         fig.text(0.0, 0.0, "\n".join(textwrap.wrap(note, 150)), fontsize=6, color="0.35", va="top")
         return
@@ -4009,10 +4009,28 @@ def _env_sigma_panels(ctx, rows=1):
     return fig, [(axes[:, i] if rows > 1 else axes[0, i], pair) for i, pair in enumerate(pairs)]
 
 
+# An episode shorter than this is a fall, not a gait: a short-legged Hopper that topples forward
+# covers its distance in a few steps, 3-12 m/s "speeds" that would squash every gait on the axis.
+FELL_STEPS = 100
+
+
+def _gait_speeds(ctx, env_name, arch, sigma, test_sigma):
+    """Per-body forward speed, mean over the seeds whose episode lasted FELL_STEPS or more (NaN
+    where the body fell sooner in every seed); None if a seed lacks speeds."""
+    found = [ctx["artifacts"].results(Point(env_name, arch, sigma), ctx["seeds"], test_sigma, ctx["n_bodies"],
+                                      ctx["profile"], field) for field in ("speeds", "lengths")]
+    if any(len(f) < len(ctx["seeds"]) for f in found):
+        return None
+    (speeds, lengths) = (np.array([f[k] for k in ctx["seeds"]], float) for f in found)
+    walked = lengths >= FELL_STEPS
+    count = walked.sum(0)
+    return np.where(count > 0, np.where(walked, speeds, 0).sum(0) / np.maximum(count, 1), np.nan)
+
+
 def fig_intensity(ctx):
     """Return (top) and forward speed (bottom) vs ||p|| of every IID and OOD test body (a point
-    per body, mean over seeds; returns with a sigmoid fit). Eval files without speeds leave the
-    bottom row empty."""
+    per body, mean over seeds; returns with a sigmoid fit). The speeds leave out the episodes
+    shorter than FELL_STEPS (falls); eval files without speeds leave the bottom row empty."""
     fig, panels = _env_sigma_panels(ctx, rows=2)
     missing = []
     for (ax, ax_speed), (e, sigma) in panels:
@@ -4020,21 +4038,24 @@ def fig_intensity(ctx):
             for axis, field in ((ax, "returns"), (ax_speed, "speeds")):
                 xs, ys = [], []
                 for test_sigma in SIGMAS_TEST:
-                    r = _per_body(ctx, e, arch, sigma, test_sigma, missing if field == "returns" else [], field)
+                    r = (_per_body(ctx, e, arch, sigma, test_sigma, missing) if field == "returns"
+                         else _gait_speeds(ctx, e, arch, sigma, test_sigma))
                     if r is not None:
                         xs.append(np.linalg.norm(load_testset(e, test_sigma)[0][:len(r)], axis=1))
                         ys.append(r)
                 if len(xs) < len(SIGMAS_TEST):
                     continue
                 x, y = np.concatenate(xs), np.concatenate(ys)
-                axis.scatter(x, y, s=4, alpha=0.4, color=ARCH[arch].color, lw=0,
-                             label=ARCH[arch].label if field == "speeds" else None)
+                fell = np.isnan(y)
+                label = ARCH[arch].label + (f" ({fell.sum()} fell)" if fell.any() else "")
+                axis.scatter(x[~fell], y[~fell], s=4, alpha=0.4, color=ARCH[arch].color, lw=0,
+                             label=label if field == "speeds" else None)
                 params = fit_sigmoid(x, y) if field == "returns" else None
                 if params is not None:
                     grid = np.linspace(x.min(), x.max(), 200)
                     axis.plot(grid, sigmoid(grid, *params), color=ARCH[arch].color, label=ARCH[arch].label)
         ax.set(title=f"{ENV[e].label}, trained σ = {sigma}", ylabel="return")
-        ax_speed.set(xlabel="perturbation ||p||", ylabel="forward speed (m/s)")
+        ax_speed.set(xlabel="perturbation ||p||", ylabel=f"forward speed (m/s)\nepisodes ≥ {FELL_STEPS} steps")
         say_if_empty(ax)
         say_if_empty(ax_speed)
         ax_speed.axhline(STANDING_SPEED, color="k", lw=0.6, ls=":")

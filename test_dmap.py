@@ -2044,6 +2044,23 @@ def test_partial_draws_the_cells_there_are_and_names_the_missing_ones(figure_gri
     assert any("ant/oracle/sigma0.3/seed0" in text.get_text() for text in fig.texts)
 
 
+def test_the_intensity_speeds_leave_out_the_falls():
+    """A body's speed is its mean over the seeds in which it lasted FELL_STEPS: a topple over a few
+    steps (9 m/s, 11 m/s) is not a gait; a body that fell in every seed has none."""
+    data = {"speeds": {0: [0.5, 9.0, 0.2, 4.0], 1: [0.7, 0.3, 11.0, 6.0]},
+            "lengths": {0: [1000, 12, 1000, 3], 1: [1000, 1000, 5, 7]}}
+
+    class Cached:   # the two fields of one Point's seeds, as Artifacts.results returns them
+        def results(self, point, seeds, test_sigma, n_bodies, profile, field):
+            return {k: v for k, v in data[field].items() if k in seeds}
+
+    ctx = {"artifacts": Cached(), "seeds": [0, 1], "n_bodies": 4, "profile": "smoke"}
+    speeds = dmap._gait_speeds(ctx, "hopper", "oracle", 0.3, 0.7)
+    np.testing.assert_allclose(speeds[:3], [0.6, 0.3, 0.2])
+    assert np.isnan(speeds[3])
+    assert dmap._gait_speeds({**ctx, "seeds": [0, 1, 2]}, "hopper", "oracle", 0.3, 0.7) is None   # seed 2 missing
+
+
 def test_normalised_rewards_split_iid_ood_as_the_paper_and_drop_negative_oracles():
     assert dmap.split_tests(0.3) == {"IID": [0.1, 0.3], "OOD": [0.5, 0.7]}   # IID: test σ <= train σ
     ratios, dropped = dmap.oracle_ratios([500.0, -300.0, 200.0, 10.0], [1000.0, -100.0, 0.0, 20.0])
