@@ -15,6 +15,7 @@ from __future__ import annotations
 import collections
 import contextlib
 import copy
+import csv
 import dataclasses
 import errno
 import functools
@@ -3704,15 +3705,37 @@ def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET
 
 
 # --- Ours against the paper's verdicts --------------------------------------------------------
+def _mark(archs, winner):
+    """"TCN > DMAP", or "no difference" when winner is None."""
+    if winner is None:
+        return "no difference"
+    return f"{ARCH[winner].label} > {ARCH[next(a for a in archs if a != winner)].label}"
+
+
 def verdict_text(v):
     """"Hopper σ = 0.3: paper TCN > DMAP; ours TCN > DMAP (p = 2.3e-09, 3 seeds): agree"."""
-    def mark(winner):
-        if winner is None:
-            return "no difference"
-        loser = next(a for a in v["archs"] if a != winner)
-        return f"{ARCH[winner].label} > {ARCH[loser].label}"
+    mark = functools.partial(_mark, v["archs"])
     ours = f"ours {mark(v['ours'])} (p = {v['p']:.2g}, {v['n']} seed(s))" if v["n"] else "ours untested (no cells)"
     return f"{ENV[v['env']].label} σ = {v['sigma']}: paper {mark(v['paper'])}; {ours}: {v['agreement']}"
+
+
+VERDICT_COLUMNS = ("body", "σ", "table", "paper (p < 0.001)", "ours", "difference", "per body", "p", "seeds",
+                   "verdict")
+
+
+def verdict_rows(tables):
+    """Every verdict of the two-arch tables, one row of VERDICT_COLUMNS each, by body then σ:
+    the scorecard a reviewer reads first. An untested row keeps its place, its numbers None."""
+    rows = []
+    for t in tables:
+        for v in t.get("verdicts", []):
+            first, second = (ARCH[a].label for a in v["archs"])
+            tested = v["n"] > 0
+            rows.append((ENV_NAMES.index(v["env"]), v["sigma"], [
+                ENV[v["env"]].label, v["sigma"], t["label"], _mark(v["archs"], v["paper"]),
+                _mark(v["archs"], v["ours"]) if tested else "untested", f"{second} − {first}",
+                v["diff"] if tested else None, v["p"] if tested else None, v["n"], v["agreement"]]))
+    return [row for *_, row in sorted(rows, key=lambda r: r[:2])]   # a stable sort keeps the tables' order
 
 
 def verdict_summary(tables):
@@ -3721,6 +3744,26 @@ def verdict_summary(tables):
     tested = [v for v in vs if v["agreement"] != "untested"]
     agree = sum(v["agreement"] == "agree" for v in tested)
     return f"paper verdicts: {agree} of {len(tested)} tested agree; {len(vs) - len(tested)} untested"
+
+
+def render_verdicts(tables, fmt):
+    """The scorecard (verdict_rows) as CSV, or as Markdown with verdict_summary under it."""
+    rows = verdict_rows(tables)
+    if fmt == "csv":
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(VERDICT_COLUMNS)
+        for *head, diff, p, n, agreement in rows:   # numbers as numbers; untested: empty
+            writer.writerow([*head, *(["", ""] if diff is None else [f"{diff:.2f}", f"{p:.3g}"]), n, agreement])
+        return buf.getvalue()
+    lines = ["**The paper's verdicts against ours**: each mark of the paper's two-arch tables (bold: a "
+             f"paired t-test at p < {P_BOLD:g}; unmarked: no difference) beside our paired t-test of the "
+             "same two archs over the test bodies, on per-body means over the seeds both have.", "",
+             "| " + " | ".join(VERDICT_COLUMNS) + " |", "|" + "---|" * len(VERDICT_COLUMNS)]
+    for *head, diff, p, n, agreement in rows:
+        numbers = ["", ""] if diff is None else [f"{diff:+.0f}", f"{p:.2g}"]
+        lines.append("| " + " | ".join(map(str, [*head, *numbers, n, agreement])) + " |")
+    return "\n".join(lines + ["", verdict_summary(tables)]) + "\n"
 
 
 def comparison_lines(table):
@@ -3786,8 +3829,6 @@ def render_table(table, fmt):
         lines += [r"\end{table}"]
         return "\n".join(lines) + "\n"
     if fmt == "csv":
-        import csv
-        import io
         buf = io.StringIO()
         writer = csv.writer(buf)   # one number per column: mean, SEM, median speed, seeds, the paper's
         writer.writerow(header[:1] + [f"{h} {q}" for h in header[1:] for q in CSV_QUANTITIES] + ["bold"])
@@ -4918,7 +4959,8 @@ def verify(n_bodies, jobs, artifacts):
 @click.option("--format", "formats", default="md,tex,csv", show_default=True)
 @click.option("--tables", default=",".join(TABLES), show_default=True)
 @click.option("--compare-paper", is_flag=True, help="Print the paper's mean ± SEM beside each cell and its verdicts "
-              "under the two-arch tables (with --testset paper: ours against its returns body by body).")
+              "under the two-arch tables, then all of them in one scorecard (verdicts.md, verdicts.csv); with "
+              "--testset paper: ours against its returns body by body.")
 @click.option("--out", type=click.Path(file_okay=False), help="Where the table files go. Default: <artifacts>/tables "
               "(<artifacts>/tables/paper with --testset paper).")
 @TESTSET_OPTION
@@ -4957,7 +4999,10 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
                     unwritable = e.strerror or str(e)
         click.echo("\n" + render_table(table, "md"))
     if compare_paper and any("verdicts" in t for t in report.tables.values()):
-        click.echo("\n" + verdict_summary(report.tables.values()))
+        for fmt in set(formats) & {"md", "csv"}:    # the scorecard of every two-arch table
+            if unwritable is None:
+                write_atomic(out / f"verdicts.{fmt}", render_verdicts(report.tables.values(), fmt))
+        click.echo("\n" + render_verdicts(report.tables.values(), "md"))
     if report.missing and not train_missing:
         click.echo(f"{len(report.missing)} cells are missing (shown as {MISSING}), about {report.missing_cpu_h:.1f} "
                    "CPU-hours. To fill them: python dmap.py reproduce --train --jobs N (same options)")

@@ -1547,6 +1547,21 @@ def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
     assert "  % - Ant σ = 0.3: paper DMAP > TCN; ours untested (no cells): untested" in dmap.render_table(tcn, "tex")
     plain = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper"], [0.3], [0, 1], "smoke")
     assert "verdicts" not in plain and "paper" not in dmap.render_table(plain, "md")
+    # the scorecard: every verdict in one table, by body (Ant before Hopper), the summary under it
+    diff = tcn["verdicts"][0]["diff"]
+    card = dmap.render_verdicts([simple, tcn], "md")
+    assert f"| Hopper | 0.3 | tab:tcn_dmap_iid | TCN > DMAP | DMAP > TCN | DMAP − TCN | {diff:+.0f} | 1.3e-09 | 2 | disagree |" in card
+    assert "| Ant | 0.3 | tab:tcn_dmap_iid | DMAP > TCN | untested | DMAP − TCN |  |  | 0 | untested |" in card
+    assert card.index("| Ant |") < card.index("| Hopper | 0.3 | tab:simple_oracle") < card.index("| Hopper | 0.3 | tab:tcn")
+    assert card.endswith("\npaper verdicts: 1 of 2 tested agree; 1 untested\n")
+    header, *rows = csv_module.reader(io.StringIO(dmap.render_verdicts([simple, tcn], "csv")))
+    assert header == list(dmap.VERDICT_COLUMNS) and len(rows) == 3
+    assert float(rows[2][6]) == pytest.approx(diff, abs=0.01) and rows[2][-1] == "disagree" and rows[0][6:8] == ["", ""]
+    out = run_cli("reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "tcn,dmap", "--sigmas", "0.3",
+                  "--seeds", "0-1", "--tables", "tab:tcn_dmap_iid", "--compare-paper", "--format", "md",
+                  "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert (tmp_path / "t" / "verdicts.md").read_text() in out.stdout and not (tmp_path / "t" / "verdicts.csv").exists()
 
 
 def test_only_evals_of_the_policy_now_in_a_cell_and_of_the_profiles_config_count(tmp_path):
