@@ -3069,13 +3069,32 @@ def _train_cpu_s(cell, profile, measured=None):
     return b["env_steps"] * (EST_STEP_S + b["utd"] * update_s * EST_SHARED_CORES)
 
 
-def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False, measured=None):
+def trained_share(artifacts, cell, profile):
+    """The share (0..1) of the cell's training that a stopped run has done, which a rerun resumes:
+    the last curve row beside its checkpoint.pt against the profile's budget (SAC's env steps, RMA
+    phase 2's rounds); 0 without a checkpoint. Read from the curve, not the ~100 MB checkpoint."""
+    d = artifacts.dir(cell)
+    if not (d / Artifacts.CHECKPOINT).exists():
+        return 0.0
+    try:
+        row = read_curve(Artifacts.files(d).curve)[-1]
+    except (DmapError, IndexError):
+        return 0.0
+    cfg = TrainConfig.for_cell(cell, profile)
+    done = (row["round"] + 1) / cfg.rma_rounds if "round" in row.dtype.names else row["env_step"] / cfg.env_steps
+    return float(np.clip(done, 0.0, 1.0))
+
+
+def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False, measured=None,
+                   share=lambda cell: 0.0):
     """Rough CPU seconds to fill `cells`: evaluate each, and train the weights each one reads
     (dmap-ne: its dmap cell) and needs (rma: its Oracle), each such cell once and only where
-    `trained(cell)` says it is not trained yet; `measured`: measured_train_s()."""
+    `trained(cell)` says it is not trained yet, less the `share(cell)` a stopped run has done
+    (trained_share); `measured`: measured_train_s()."""
     eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
     to_train = {t for c in cells for t in c.trains}
-    return len(cells) * eval_s + sum(_train_cpu_s(c, profile, measured) for c in to_train if not trained(c))
+    return len(cells) * eval_s + sum(_train_cpu_s(c, profile, measured) * (1 - share(c))
+                                     for c in to_train if not trained(c))
 
 
 def fill_cell(artifacts, cell, profile, n_bodies, train_missing=True, testset="ours", log=lambda *_: None):
@@ -3260,7 +3279,8 @@ def grid_waves(artifacts, cells, profile, n_bodies, train_missing):
     counting only what it still has to train."""
     measured = measured_train_s(artifacts, profile)
     trained = (lambda c: artifacts.trained(c, profile) is not None) if train_missing else (lambda c: True)
-    cost = {c: estimate_cpu_s([c], profile, n_bodies, trained, measured) for c in cells}
+    share = functools.partial(trained_share, artifacts, profile=profile)
+    cost = {c: estimate_cpu_s([c], profile, n_bodies, trained, measured, share) for c in cells}
     return [sorted((c for c in cells if (c.trains != (c,)) == second), key=lambda c: -cost[c])
             for second in (False, True)]
 
@@ -3877,13 +3897,19 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     missing = [c for c in cells if before[c] == "missing"]
     measured = measured_train_s(artifacts, profile)
     priced = {(c.source.env, c.source.arch) for c in missing} & set(measured)
-    cpu_h = estimate_cpu_s(missing, profile, n_bodies,
-                           trained=lambda c: artifacts.trained(c, profile) is not None, measured=measured) / 3600
+    def trained(c):
+        return artifacts.trained(c, profile) is not None
+    share = functools.partial(trained_share, artifacts, profile=profile)
+    cpu_h = estimate_cpu_s(missing, profile, n_bodies, trained, measured, share) / 3600
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
         f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill"
         + (f"; {len(priced)} (env, arch) priced from the wall times of trained cells" if priced else "") + ")"
         + (f", broken {counts['broken']} (listed at the end)" if broken else ""))
+    for c in dict.fromkeys(t for m in missing for t in m.trains):   # stopped runs: priced for what is left
+        if not trained(c) and share(c) > 0:
+            log(f"  {c.label} resumes from its checkpoint: "
+                f"{training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}")
     todo = [c for c in cells if before[c] == "trained" or (train_missing and before[c] == "missing")]
     if todo and not train_missing and not os.access(root, os.W_OK):   # a read-only copy: tables only
         log(f"{root} is read-only: {len(todo)} trained cells are not evaluated (shown as {MISSING})")

@@ -1662,6 +1662,26 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "medium") == {}
 
 
+def test_a_stopped_run_is_priced_for_what_it_has_left(tmp_path):
+    """A checkpoint beside a curve at 400 k of the 1 M medium steps: 60 % of the cell is left."""
+    cell = dmap.Cell("hopper", "simple", 0.3, 0)
+    artifacts, d = dmap.Artifacts(tmp_path), dmap.Artifacts(tmp_path).dir(cell)
+    d.mkdir(parents=True)
+    rows = [[step, step / 100, step // 4, step // 1000, 500.0, 0.3, 0.1, 1.0, -5.0] for step in (200_000, 400_000)]
+    (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows]))
+    assert dmap.trained_share(artifacts, cell, "medium") == 0.0          # no checkpoint: nothing resumes
+    (d / "checkpoint.pt").write_bytes(b"a stand-in: only its presence is read")
+    share = functools.partial(dmap.trained_share, artifacts, profile="medium")
+    assert share(cell) == pytest.approx(0.4)
+    full = dmap.estimate_cpu_s([cell], "medium")
+    eval_s = full - dmap._train_cpu_s(cell, "medium")
+    assert dmap.estimate_cpu_s([cell], "medium", share=share) == pytest.approx(eval_s + 0.6 * (full - eval_s))
+    out = run_cli("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.3", "--seeds", "0",
+                  "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert "hopper/simple/sigma0.3/seed0 resumes from its checkpoint: 400,000 of 1,000,000 env steps" in out.stdout
+
+
 def test_the_grid_runs_what_is_left_to_train_longest_first(tmp_path):
     """A trained cell only evaluates, so it goes after the ones still to train, whatever its arch;
     a measured wall time orders its kind; RMA and DMAP-ne wait for the cells they read."""
