@@ -31,6 +31,7 @@ import sys
 import tempfile
 import textwrap
 import time
+import warnings
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -4034,8 +4035,10 @@ def fig_curves(ctx):
                     continue
                 n = min(len(c) for c in curves)
                 y = np.array([c[column][:n] for c in curves])
-                x, mean = curves[0]["env_step"][:n], np.nanmean(y, 0)
-                sem = np.nanstd(y, 0, ddof=1) / np.sqrt(len(y)) if len(y) > 1 else np.zeros_like(mean)
+                with warnings.catch_warnings():   # a row before any seed's first episode ended: a gap
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    x, mean = curves[0]["env_step"][:n], np.nanmean(y, 0)
+                    sem = np.nanstd(y, 0, ddof=1) / np.sqrt(len(y)) if len(y) > 1 else np.zeros_like(mean)
                 ax.plot(x, mean, color=ARCH[arch].color, label=ARCH[arch].label, lw=1.2)
                 ax.fill_between(x, mean - sem, mean + sem, color=ARCH[arch].color, alpha=0.25, lw=0)
             ax.set(title=f"{ENV[e].label}, σ = {sigma}", xlabel="env steps",
