@@ -3898,6 +3898,7 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     missing = [c for c in cells if before[c] == "missing"]
     measured = measured_train_s(artifacts, profile)
     priced = {(c.source.env, c.source.arch) for c in missing} & set(measured)
+
     def trained(c):
         return artifacts.trained(c, profile) is not None
     share = functools.partial(trained_share, artifacts, profile=profile)
