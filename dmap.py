@@ -3077,9 +3077,8 @@ def trained_share(artifacts, cell, profile):
     d = artifacts.dir(cell)
     if not (d / Artifacts.CHECKPOINT).exists():
         return 0.0
-    try:
-        row = read_curve(Artifacts.files(d).curve)[-1]
-    except (DmapError, IndexError):
+    row = last_curve_row(d)
+    if row is None:
         return 0.0
     cfg = TrainConfig.for_cell(cell, profile)
     done = (row["round"] + 1) / cfg.rma_rounds if "round" in row.dtype.names else row["env_step"] / cfg.env_steps
@@ -3225,12 +3224,20 @@ def start_ray(address):
 PROGRESS_EVERY_S = 600   # how often a grid logs the cells being trained (a DMAP cell takes hours)
 
 
+def last_curve_row(d):
+    """The last row of the cell directory d's curve.csv; None for a curve being replaced, not yet
+    written or empty."""
+    try:
+        return read_curve(Artifacts.files(d).curve)[-1]
+    except (DmapError, IndexError):
+        return None
+
+
 def training_progress(d, cfg):
     """A run's last curve row against its config, in words: SAC's env steps, return and speed, or
     RMA phase 2's round and student return; None before its first row."""
-    try:   # a curve being replaced, or not yet written
-        row = read_curve(Artifacts.files(d).curve)[-1]
-    except (DmapError, IndexError):
+    row = last_curve_row(d)
+    if row is None:
         return None
     if "round" in row.dtype.names:   # rounds count from 0
         return (f"RMA phase 2 round {row['round'] + 1:.0f} of {cfg.rma_rounds}, {row['samples']:,.0f} samples, "
