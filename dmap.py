@@ -3593,6 +3593,11 @@ GRID_TABLES = {  # label: (train sigma or None for IID, caption)
     "tab:ood_sigma_05": (0.5, "OOD performance for all architectures (train σ 0.5), as mean ± SEM."),
 }
 TABLES = tuple(PAIR_TABLES) + tuple(GRID_TABLES)
+
+
+def tables_of(sigmas):
+    """The tables a grid of these train σ fills: a train σ's OOD table is all — without it."""
+    return [label for label in TABLES if GRID_TABLES.get(label, (None,))[0] in (None, *sigmas)]
 FORMATS = ("md", "tex", "csv")
 
 
@@ -4994,7 +4999,8 @@ def verify(n_bodies, jobs, artifacts):
 @click.option("--bodies", "n_bodies", type=click.IntRange(1, TESTSET_SIZE), default=TESTSET_SIZE,
               show_default=True, help="Test bodies per test set (fewer: a quick look, its own cells).")
 @click.option("--format", "formats", default="md,tex,csv", show_default=True)
-@click.option("--tables", default=",".join(TABLES), show_default=True)
+@click.option("--tables", help="Comma-separated labels. Default: every table of the asked --sigmas (a train "
+              "σ's OOD table only where that σ is asked).")
 @click.option("--compare-paper", is_flag=True, help="Print the paper's mean ± SEM beside each cell and its verdicts "
               "under the two-arch tables, then all of them in one scorecard (verdicts.md, verdicts.csv); with "
               "--testset paper: ours against its returns body by body.")
@@ -5013,7 +5019,7 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
     sigmas = _list(sigmas, float, SIGMAS_TRAIN, "sigma")
     seeds = _list(seeds, int, what="seed")
     formats = _list(formats, str, FORMATS, "format")
-    labels = _list(tables, str, TABLES, "table")
+    labels = _list(tables, str, TABLES, "table") if tables else tables_of(sigmas)
     check_positive("jobs", jobs)
     if executor == "local" and address is not None:
         raise DmapError("--address is the Ray cluster's: it needs --executor ray")

@@ -1912,6 +1912,12 @@ def test_reproduce_without_results_marks_every_cell_missing(tmp_path):
         assert f"**{label}**" in out.stdout
         for fmt in dmap.FORMATS:
             assert (tmp_path / "tables" / f"{label.split(':')[1]}.{fmt}").stat().st_size > 0
+    one = run_cli("reproduce", "--artifacts", str(tmp_path), "--envs", "hopper", "--sigmas", "0.3", "--out",
+                  str(tmp_path / "one"))   # one train σ: the other σ's OOD tables would be all —
+    assert one.returncode == 0, one.stderr
+    assert "**tab:ood_sigma_03**" in one.stdout and "**tab:ood_sigma_01**" not in one.stdout
+    assert sorted(p.stem for p in (tmp_path / "one").glob("*.md")) == sorted(
+        label.split(":")[1] for label in dmap.TABLES if label not in ("tab:ood_sigma_01", "tab:ood_sigma_05"))
 
 
 def test_cli_bad_input_is_one_line_without_traceback(tmp_path):
