@@ -2549,14 +2549,17 @@ class Reporter:
         self.cfg, self.s, self.bar, self.log, self.lines = cfg, state, bar, log, progress and bar is None
         if bar is not None:
             bar.update(state.step)
-        self.t0, self.step0 = time.perf_counter(), state.step
+        self.t0, self.step0, self.rate = time.perf_counter(), state.step, None
 
     def __call__(self, sac):
         s, cfg = self.s, self.cfg
-        rate = (s.step - self.step0) / (time.perf_counter() - self.t0)
-        status = f"{rate:.0f} steps/s, " + ("last episode: return {:.0f}, {:.2f} m/s".format(
-            *s.recent[-1]) if s.recent else "no episode finished yet")
-        if crossed(s.step, cfg.log_every, cfg.num_envs) or s.step >= cfg.env_steps:
+        row = crossed(s.step, cfg.log_every, cfg.num_envs) or s.step >= cfg.env_steps
+        if row:   # the rate since the last row: since the start it would count the fast steps before learning
+            now = time.perf_counter()
+            self.rate, self.t0, self.step0 = (s.step - self.step0) / (now - self.t0), now, s.step
+        status = (f"{self.rate:.0f} steps/s, " if self.rate else "") + (
+            "last episode: return {:.0f}, {:.2f} m/s".format(*s.recent[-1]) if s.recent else "no episode finished yet")
+        if row:
             s.curve.append(curve_row(s, sac))
             s.losses = dict(SUMS_ZERO)
             if self.lines:

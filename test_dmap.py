@@ -15,6 +15,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 
 from pathlib import Path
 
@@ -863,6 +864,20 @@ def test_every_arch_trains_and_writes_a_loadable_cell(tmp_path, env_name, arch):
     assert meta["env_steps"] == 600 and meta["updates"] == 75 and meta["profile"] == "smoke"
     rows = (d / "curve.csv").read_text().splitlines()
     assert rows[0].split(",") == list(dmap.CURVE_COLUMNS) and len(rows) == 1 + 6
+
+
+def test_the_logged_rate_is_of_the_steps_since_the_last_row(monkeypatch):
+    """Before learning_starts a step is ~50x faster: a rate since the start would overstate the rest."""
+    clock = iter([0.0, 10.0, 110.0])   # 1000 steps in 10 s, then 1000 in 100 s
+    monkeypatch.setattr(dmap.time, "perf_counter", lambda: next(clock))
+    monkeypatch.setattr(dmap, "curve_row", lambda s, sac: ())
+    cfg, lines = smoke_cfg(log_every=1000), []
+    state = types.SimpleNamespace(step=0, updates=0, recent=[], curve=[], losses={})
+    report = dmap.Reporter(cfg, state, None, True, lines.append)
+    for step in (1000, 2000):
+        state.step = step
+        report(None)
+    assert ", 100 steps/s," in lines[0] and ", 10 steps/s," in lines[1], lines
 
 
 def _weights_and_curve(d):
