@@ -89,7 +89,7 @@ SAC_CHOICES = {"critic_loss": ("huber", "mse"), "per_priority": ("mean", "max"),
 PER_ALPHA, PER_BETA, PER_EPS = 0.6, 0.4, 1e-6
 ATTENTIONS = ("formula", "released")  # DMAP's K: the paper's formula, or the authors' released code
 DEFAULT_ATTENTION = "formula"
-PRECISIONS = ("fp32", "bf16")        # of the history encoders (TCN, RMA's adapter, DMAP's K and V)
+PRECISIONS = ("fp32", "bf16")        # of the history encoders that may run bf16 (ArchSpec.bf16: TCN, DMAP's K and V)
 CONVS = ("conv1d", "banded")         # how a history encoder's fp32 conv stack runs (TemporalConv)
 
 
@@ -114,7 +114,7 @@ class ArchSpec:
     phase2: bool = False        # trained by RMA's phase 2 (TrainConfig's rma_ fields), not by SAC
     # seconds per gradient update (batch 256, one thread) on hopper and on ant (18 and 36 history
     # channels), measured on this project's 2-core machine (`bench --what update`); other bodies
-    # are priced by their channel count in between (_train_cpu_s). Estimates only.
+    # are priced by their channel count in between (_update_s). Estimates only.
     update_s: tuple = None
 
     @property
@@ -698,7 +698,6 @@ class HistoryWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self)
         gym.Wrapper.__init__(self, env)
         n_s, n_a = env.observation_space.shape[0], env.action_space.shape[0]
-        self.n_s = n_s
         self.observation_space = gym.spaces.Dict({
             "state": env.observation_space,
             "prev_action": gym.spaces.Box(-1.0, 1.0, (n_a,), np.float32),
@@ -1118,8 +1117,8 @@ class Rollout:
 
 # =============================================================================================
 # 5. Networks
-# Owns every actor and critic (paper §3, Appendix table "Parameters of SAC"), the arch registry
-# and the encoders' precision and conv. Uses sections 1 and 3, and torch.
+# Owns every actor and critic (paper §3, Appendix table "Parameters of SAC"), each arch's nets
+# (ARCH_NETS) and the encoders' precision and conv. Uses sections 1 and 3, and torch.
 # Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
 # =============================================================================================
 
@@ -1791,12 +1790,15 @@ class TrainConfig:
     time_limit: str = _option("Bootstrap at the 1000-step limit (default) or treat it as terminal (RLlib).",
                               choices=SAC_CHOICES["time_limit"], default="bootstrap")
     # networks and precision (precision and conv: per machine, HOW_IT_RUNS)
-    attention: str = _option("DMAP only: the paper's formula (default) or the authors' released computation.",
+    attention: str = _option(f"{'/'.join(a for a in ARCH if ARCH[a].attention)} only: the paper's formula (default) "
+                             "or the authors' released computation.",
                              choices=ATTENTIONS, default=DEFAULT_ATTENTION)
-    precision: str = _option("Of the history encoders (tcn, dmap; batches of 64 or more). Default: bf16 where "
+    precision: str = _option(f"Of the history encoders ({', '.join(a for a in ARCH if ARCH[a].bf16)}; batches of "
+                             f"{BF16_MIN_BATCH} or more). Default: bf16 where "
                              "the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
-    conv: str = _option("How the history encoder's fp32 conv stack runs (tcn, dmap, rma). Default: banded "
-                        "GEMMs for dmap on a CPU without native bf16, else conv1d (Conv1d).", choices=CONVS)
+    conv: str = _option(f"How the history encoder's fp32 conv stack runs ({', '.join(ENCODER_ARCHS)}). Default: "
+                        f"banded GEMMs for {', '.join(a for a in ARCH if ARCH[a].banded)} on a CPU without native "
+                        "bf16, else conv1d (Conv1d).", choices=CONVS)
     # RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors'
     # code): rounds x episodes gathered by the student, epochs over the growing set
     rma_lr: float = 1e-3
@@ -1822,7 +1824,7 @@ class TrainConfig:
         settable = {f.name for f in dataclasses.fields(cls)} - {f.name for f in dataclasses.fields(Cell)} - {"profile"}
         unknown = {k for k in given if k not in settable or not applies(k, cell.arch)}
         if unknown:
-            only = {frozenset({"attention"}): " (attention applies to dmap only)",
+            only = {frozenset({"attention"}): f" (attention applies to {', '.join(a for a in ARCH if ARCH[a].attention)} only)",
                     frozenset({"conv"}): f" (conv applies to {', '.join(ENCODER_ARCHS)} only)"
                     }.get(frozenset(unknown), "")
             raise DmapError(f"unknown config keys {sorted(unknown)}{only}")
@@ -2327,10 +2329,10 @@ def _env_seed(seed, step):
 
 
 class Interrupted(Exception):
-    """SIGINT/SIGTERM reached the trainer: the checkpoint was written; rerun to resume. The CLI
-    exits 128 + signum (130 for Ctrl-C, 143 for SIGTERM)."""
+    """SIGINT/SIGTERM stopped a run (a trainer: its checkpoint was written; eval and the grid: what
+    was written is kept); rerun to resume. The CLI exits 128 + signum (130 for Ctrl-C, 143 for SIGTERM)."""
 
-    def __init__(self, message, signum=signal.SIGINT):
+    def __init__(self, message, signum):
         super().__init__(message, int(signum))
         self.signum = int(signum)
 
@@ -2639,7 +2641,8 @@ def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
     the student itself gathers; the Oracle cell of the same (env, sigma, seed) is trained first.
     Resumable like train_sac: a checkpoint after every round and on SIGINT/SIGTERM."""
     device = _started(cfg, device, threads)
-    oracle_cfg = dataclasses.replace(cfg, arch="oracle", precision=default_precision("oracle", device), conv=None,
+    teacher = cfg.cell.needs.arch   # ArchSpec.needs: the cell whose policy phase 2 distils
+    oracle_cfg = dataclasses.replace(cfg, arch=teacher, precision=default_precision(teacher, device), conv=None,
                                      **{f.name: None for f in dataclasses.fields(cfg) if f.name.startswith("rma_")})
     oracle_dir = artifacts.dir(cfg.cell.needs)
     if artifacts.trained(cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
@@ -2701,7 +2704,7 @@ def config_to_train(artifacts, cell, profile, device="cpu", force=False, log=pri
 
 
 def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=print):
-    """Train one cell (SAC) into root/<env>/<arch>/sigma<σ>/seed<k>; resumable."""
+    """Train one cell into root/<env>/<arch>/sigma<σ>/seed<k> (SAC, or RMA's phase 2); resumable."""
     artifacts = Artifacts(root)
     d = artifacts.dir(cfg.cell)
     if not force and d.is_dir() and not os.access(d, os.W_OK) and artifacts.status(cfg) == "done":
@@ -3537,8 +3540,10 @@ hopper       0.5 0.7    428±21    591±23    342±19    643±25    558±22    5
 
 # The paper's bold marks in its four two-arch tables (tab:oracle_adapt, tab:dmap_ablation,
 # tab:simple_oracle, tab:tcn_dmap_iid): the arch a paired t-test found better at p < 0.001, or
-# "-" for no significant difference. One row per (table, sigma), IID; columns in ENV_NAMES order.
+# "-" for no significant difference. One row per (table, sigma), IID; a column per body, named
+# by the header (the paper's bodies, whatever order ENV keeps and whatever bodies it adds).
 PAPER_MARKS = """
+table             sigma ant    half_cheetah walker hopper
 tab:oracle_adapt  0.1  -       -       -       -
 tab:oracle_adapt  0.3  -       oracle  oracle  -
 tab:oracle_adapt  0.5  -       oracle  oracle  oracle
@@ -3557,9 +3562,10 @@ tab:tcn_dmap_iid  0.5  dmap    dmap    dmap    tcn
 def paper_marks():
     """{(table label, env, sigma): the arch the paper marks better, or None}."""
     out = {}
-    for line in PAPER_MARKS.strip().splitlines():
+    header, *rows = PAPER_MARKS.strip().splitlines()
+    for line in rows:
         label, sigma, *marks = line.split()
-        for env_name, mark in zip(ENV_NAMES, marks, strict=True):
+        for env_name, mark in zip(header.split()[2:], marks, strict=True):
             out[label, env_name, float(sigma)] = None if mark == "-" else mark
     return out
 
@@ -3627,7 +3633,7 @@ def _cell(results, n_seeds, paper=None, speeds=None, paper_bodies=None):
 
 
 def cell_text(c, fmt="md"):
-    """A table cell in words: "1123 ± 24, 0.25 m/s † (2/3 seeds) (paper 1316 ± 24)"; md and csv
+    """A table cell in words: "1123 ± 24, 0.05 m/s † (2/3 seeds) (paper 1316 ± 24)"; md and csv
     plain, tex with its numbers in math mode. Missing: —; one episode: no SEM."""
     tex = fmt == "tex"
     missing, pm_sign, thin, dagger = ("---", r"\pm", r"\,", r"$^{\dagger}$") if tex else (MISSING, "±", " ", f" {STANDING_MARK}")
@@ -4020,10 +4026,10 @@ def _require(missing, what, ctx=None, fig=None):
     raise MissingCells(f"{what}: missing {shown} (python dmap.py reproduce --train ... fills them)")
 
 
-def _per_body(ctx, env_name, arch, sigma, test_sigma, missing, field="returns"):
-    """Per-body mean return (or speed, ...) over the asked seeds (None if any seed is missing)."""
+def _per_body(ctx, env_name, arch, sigma, test_sigma, missing):
+    """Per-body mean return over the asked seeds (None if any seed is missing)."""
     res = ctx["artifacts"].results(Point(env_name, arch, sigma), ctx["seeds"], test_sigma, ctx["n_bodies"],
-                                         ctx["profile"], field)
+                                   ctx["profile"], "returns")
     lost = [Cell(env_name, arch, sigma, k).label + f" (eval σ {test_sigma})" for k in ctx["seeds"] if k not in res]
     missing += lost
     return None if lost else np.mean(list(res.values()), axis=0)
@@ -4413,7 +4419,7 @@ def fig_paper(ctx):
     paper, artifacts, points = paper_results(), ctx["artifacts"], 0
     for arch in PAPER_ARCH_ORDER:
         xy = [(paper[e, sigma, t, arch][0], mean_sem(r)[0])
-              for e in ctx["envs"] for sigma in ctx["sigmas"] for t in SIGMAS_TEST
+              for e in ctx["envs"] for sigma in ctx["sigmas"] for t in SIGMAS_TEST if (e, sigma, t, arch) in paper
               if (r := artifacts.results(Point(e, arch, sigma), ctx["seeds"], t, ctx["n_bodies"], ctx["profile"]))]
         if xy:
             ax.scatter(*zip(*xy), s=14, color=ARCH[arch].color, label=ARCH[arch].label)
@@ -4429,7 +4435,8 @@ def fig_paper(ctx):
     ax.set(xlim=(min(0, ax.get_xlim()[0]), top), ylim=(min(0, ax.get_ylim()[0]), top), xlabel="the paper's mean return",
            ylabel="our mean return", title=f"Every cell with results ({points}), profile {ctx['profile']}")
     legend(ax, fontsize=6, loc="upper left")
-    columns = [(e, sigma) for e in ENV_NAMES for sigma in SIGMAS_TRAIN]
+    marked = {(e, sigma) for _, e, sigma in paper_marks()}   # the paper's bodies: a body it lacks has no column
+    columns = [(e, sigma) for e in ENV_NAMES for sigma in SIGMAS_TRAIN if (e, sigma) in marked]
     rows = []
     for label in PAIR_TABLES:
         table = build_table(label, ctx["artifacts"], ENV_NAMES, SIGMAS_TRAIN, ctx["seeds"], ctx["profile"],
@@ -4529,7 +4536,7 @@ def matmul_gflops(n=512):
     return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
 
 
-BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3, "rma": 1.3}   # the bf16 update speed-up over fp32 aimed at
+BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3}   # the bf16 update speed-up over fp32 aimed at
 
 
 def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"), ("ant", "tcn"))):
@@ -4644,7 +4651,7 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
     lines = [f"matmul 512x512 fp32, {torch.get_num_threads()} thread(s): {peak:.1f} GFLOP/s"]
     for env_name in envs:
         batch = random_batch(env_name, batch_size)
-        for arch in ARCH_NETS:
+        for arch in (a for a in ARCH_NETS if not ARCH[a].phase2):   # RMA's actor is fitted, not by SAC
             sac = SAC(arch, env_name, sac_hparams())
             with FlopCounterMode(display=False) as counter:
                 sac.update(batch)
@@ -4655,7 +4662,7 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
                          f"{flops * rate / 1e9:6.1f} GFLOP/s = {flops * rate / 1e9 / peak:4.0%} of matmul (target >= 50%); "
                          f"{kernel_s / profiled_s:4.0%} of the time in matmul/conv kernels, which run at "
                          f"{flops / kernel_s / 1e9 / peak:4.0%} of matmul")
-            if arch in ENCODER_ARCHS and native_bf16():
+            if ARCH[arch].bf16 and native_bf16():
                 bf16 = SAC(arch, env_name, sac_hparams(), precision="bf16")
                 r = _interleaved({"fp32": lambda: sac.update(batch), "bf16": lambda: bf16.update(batch)})
                 lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
@@ -4889,7 +4896,7 @@ def _train_options(fn):
 @click.option("--force", is_flag=True, help="Retrain even if the cell exists (or has another config).")
 @ARTIFACTS_OPTION
 def train_command(env_name, arch, sigma, seed, profile, device, threads, force, artifacts, **overrides):
-    """Train one cell with SAC; resumes from its checkpoint, skips it when done.
+    """Train one cell (SAC; RMA: phase 2 on its Oracle); resumes from its checkpoint, skips it when done.
 
     Example: python dmap.py train --env hopper --arch dmap --sigma 0.3 --seed 0 --profile smoke
     """

@@ -1544,6 +1544,22 @@ def test_the_typed_in_marks_are_the_papers():
         assert mark is None or means[mark] == max(means.values())
 
 
+def test_a_body_the_paper_lacks_is_one_record_with_no_paper_marks(tmp_path, monkeypatch):
+    """A new body (here a second Hopper) tables, and compares where the paper has marks; the
+    marks follow the paper's bodies by name, whatever order ENV keeps."""
+    monkeypatch.setattr(dmap, "ENV", {"hopper_b": dmap.ENV["hopper"], **dict(reversed(dmap.ENV.items()))})
+    monkeypatch.setattr(dmap, "ENV_NAMES", tuple(dmap.ENV))
+    assert dmap.paper_marks()["tab:simple_oracle", "walker", 0.1] == "simple"
+    _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 12.0})
+    table = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper_b", "hopper"], [0.3], [0, 1],
+                             "smoke", compare_paper=True)
+    assert [(v["env"], v["paper"], v["ours"]) for v in table["verdicts"]] == [("hopper", "tcn", "dmap")]
+    ctx = {"artifacts": dmap.Artifacts(tmp_path), "profile": "smoke", "envs": ["hopper_b", "hopper"], "sigmas": [0.3],
+           "seeds": [0, 1], "n_bodies": 100}
+    grid = dmap.fig_paper(ctx).axes[1]
+    assert len(grid.get_xticklabels()) == 4 * 3 and "Hopper" in grid.get_xticklabels()[0].get_text()
+
+
 def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
     _fixture_results(tmp_path, {"tcn": 0.0, "dmap": 12.0, "simple": 0.0, "oracle": 12.0})
     tcn = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper", "ant"], [0.3], [0, 1], "smoke", compare_paper=True)
