@@ -117,6 +117,10 @@ class ArchSpec:
     # are priced by their channel count in between (_update_s). Estimates only.
     update_s: tuple = None
 
+    def __post_init__(self):
+        if self.trainable and not self.phase2 and self.update_s is None:   # `reproduce` prices its cells
+            raise ValueError(f"{self.label}: a SAC-trained arch needs update_s (bench --what update measures it)")
+
     @property
     def trainable(self):
         return self.weights_of is None
@@ -606,7 +610,7 @@ class MorphEnv:
         self.robot = self.robot_class()
         self.robot.np_random = self.np_random
         self.morphology = np.zeros(len(ENV[self.env_name].names))
-        self._morph_rng, self._lift = None, 0.0
+        self._morph_rng, self._lift, self._masses = None, 0.0, None
 
     def reset(self, *, seed=None, options=None):
         if seed is not None or self._morph_rng is None:
@@ -624,7 +628,7 @@ class MorphEnv:
         self.stateId = -1
         self.morphology = p
         self._x0, self._steps = float(self.robot.body_real_xyz[0]), 0
-        self.__dict__.pop("_masses", None)   # com_xy's: the new body has the old one's id
+        self._masses = None   # the new body has the old one's id
         return obs, {"morphology": p.copy()}
 
     def step(self, action):
@@ -664,8 +668,16 @@ class MorphEnv:
         state = robot.calc_state()
         self.potential = robot.calc_potential()  # no reward for the jump of the body's centre
         self.morphology = p
-        self.__dict__.pop("_masses", None)   # com_xy's: PyBullet gives the new body the old id
+        self._masses = None   # PyBullet gives the new body the old id
         return state.astype(np.float32)
+
+    def link_masses(self):
+        """Every link's mass, the base's first, read from PyBullet once per body (com_xy)."""
+        if self._masses is None:
+            body = self.robot.objects[0]
+            self._masses = np.array([self._p.getDynamicsInfo(body, j)[0]
+                                     for j in range(-1, self._p.getNumJoints(body))])
+        return self._masses
 
 
 def morph_env_class(env_name):
@@ -2743,10 +2755,8 @@ def com_xy(env):
     u = env.unwrapped
     client, body = u._p, u.robot.objects[0]
     links = list(range(client.getNumJoints(body)))
-    if getattr(u, "_masses", (None,))[0] != body:
-        u._masses = (body, np.array([client.getDynamicsInfo(body, j)[0] for j in [-1] + links]))
     xyz = [client.getBasePositionAndOrientation(body)[0]] + [s[0] for s in client.getLinkStates(body, links)]
-    m = u._masses[1]
+    m = u.link_masses()
     return (m[:, None] * np.array(xyz)[:, :2]).sum(0) / m.sum()
 
 

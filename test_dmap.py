@@ -81,6 +81,8 @@ def test_every_body_and_arch_is_one_record_that_every_table_reads():
     assert dmap.Cell("hopper", "tcn", 0.3, 1).point.seed(2) == dmap.Cell("hopper", "tcn", 0.3, 2)
     with pytest.raises(dmap.DmapError, match="it is a DMAP cell evaluated by `python dmap.py ablate`"):
         dmap.check_trainable("dmap-ne")
+    with pytest.raises(ValueError, match="a SAC-trained arch needs update_s"):   # else `reproduce` could not price it
+        dmap.ArchSpec("New", "#000000", 6)
 
 
 def test_a_new_body_is_one_record(monkeypatch):
