@@ -3358,10 +3358,11 @@ def run_grid(artifacts, cells, profile, n_bodies, jobs, train_missing, log=print
 # the return of every test body under data/<env>/performance/<name>.json, keyed by test set, in
 # body order i. `import-paper` reads a checkout of it into artifacts/ (facts only, no code).
 AUTHORS_REPO = "amathislab/dmap"
+AUTHORS_ENVS = ("ant", "half_cheetah", "walker", "hopper")   # the paper's bodies; a body added to ENV is not there
 PAPER_RETURNS = ROOT / "artifacts" / "paper" / "returns.json"
 # Their file names' arch token -> ours (the names put env and arch in either order).
 AUTHORS_ARCHS = {arch.replace("-", "_"): arch for arch in ARCH}
-AUTHORS_FILE = re.compile(rf"(?:({'|'.join(ENV_NAMES)})_)?({'|'.join(AUTHORS_ARCHS)})(?:_({'|'.join(ENV_NAMES)}))?"
+AUTHORS_FILE = re.compile(rf"(?:({'|'.join(AUTHORS_ENVS)})_)?({'|'.join(AUTHORS_ARCHS)})(?:_({'|'.join(AUTHORS_ENVS)}))?"
                           r"_sigma_0(\d)_seed_(\d+)\.json")
 
 
@@ -3400,7 +3401,7 @@ def import_authors(repo_dir, commit, log=print):
     """Their 4 x 4 test sets into artifacts/testsets/paper/ and their per-body returns into
     PAPER_RETURNS, each with its provenance (repository, commit, path) and checksum."""
     repo_dir = Path(repo_dir)
-    for env_name in ENV_NAMES:
+    for env_name in AUTHORS_ENVS:
         for sigma in SIGMAS_TEST:
             folder = Path("pybullet_m/xmls") / env_name / authors_folder(sigma)
             read = [authors_body(env_name, (repo_dir / folder / f"{env_name}_perturbed_{i}.xml").read_text())
@@ -3413,7 +3414,7 @@ def import_authors(repo_dir, commit, log=print):
                 "source": {"repository": AUTHORS_REPO, "commit": commit, "path": str(folder)}}))
             log(f"{testset_path(env_name, sigma, 'paper').relative_to(ROOT)}: {len(bodies)} bodies")
     envs, seeds = {}, {}
-    for env_name in ENV_NAMES:
+    for env_name in AUTHORS_ENVS:
         folder = repo_dir / "data" / env_name / "performance"
         for path in sorted(folder.glob("*.json")):
             match = AUTHORS_FILE.fullmatch(path.name)
