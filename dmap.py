@@ -5005,6 +5005,32 @@ def verify(n_bodies, jobs, artifacts):
         raise DmapError(f"verify found {failed} failure(s) (lines starting FAIL above)")
 
 
+def _print_and_write_tables(tables, formats, out, out_given, compare_paper):
+    """Print each table (md) and write it in every format, then the scorecard of the two-arch
+    tables' verdicts; returns why out was not writable (None: written). Read-only artifacts (a
+    shared or mounted copy) are printed only, but a directory the user named must take them."""
+    unwritable = None
+
+    def write(name, text):
+        nonlocal unwritable
+        if unwritable is None:
+            try:
+                write_atomic(out / name, text)
+            except OSError as e:
+                if out_given:
+                    raise
+                unwritable = e.strerror or str(e)
+    for label, table in tables.items():
+        for fmt in formats:
+            write(f"{label.split(':')[1]}.{fmt}", render_table(table, fmt))
+        click.echo("\n" + render_table(table, "md"))
+    if compare_paper and any("verdicts" in t for t in tables.values()):
+        for fmt in set(formats) & {"md", "csv"}:
+            write(f"verdicts.{fmt}", render_verdicts(tables.values(), fmt))
+        click.echo("\n" + render_verdicts(tables.values(), "md"))
+    return unwritable
+
+
 @cli.command()
 @PROFILE_OPTION
 @click.option("--envs", default=",".join(ENV_NAMES), show_default=True)
@@ -5050,23 +5076,9 @@ def reproduce(profile, envs, archs, sigmas, seeds, train_missing, jobs, executor
         check_artifacts(artifacts, " (or add --train to create it and train into it)")
     report = reproduce_grid(artifacts, envs, archs, sigmas, seeds, profile, n_bodies, train_missing, jobs, executor,
                             address, cpus_per_cell, labels, compare_paper, log=click.echo, testset=testset)
-    out_given, unwritable = out is not None, None
+    out_given = out is not None
     out = Path(out) if out_given else Path(artifacts) / "tables" / ("" if testset == "ours" else testset)
-    for label, table in report.tables.items():
-        for fmt in formats:
-            if unwritable is None:
-                try:
-                    write_atomic(out / f"{label.split(':')[1]}.{fmt}", render_table(table, fmt))
-                except OSError as e:   # read-only artifacts (a shared or mounted copy): print only
-                    if out_given:      # but a directory the user named must take them
-                        raise
-                    unwritable = e.strerror or str(e)
-        click.echo("\n" + render_table(table, "md"))
-    if compare_paper and any("verdicts" in t for t in report.tables.values()):
-        for fmt in set(formats) & {"md", "csv"}:    # the scorecard of every two-arch table
-            if unwritable is None:
-                write_atomic(out / f"verdicts.{fmt}", render_verdicts(report.tables.values(), fmt))
-        click.echo("\n" + render_verdicts(report.tables.values(), "md"))
+    unwritable = _print_and_write_tables(report.tables, formats, out, out_given, compare_paper)
     if report.missing and not train_missing:
         click.echo(f"{len(report.missing)} cells are missing (shown as {MISSING}), about {report.missing_cpu_h:.1f} "
                    "CPU-hours. To fill them: python dmap.py reproduce --train --jobs N (same options)")
