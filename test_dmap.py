@@ -1460,6 +1460,21 @@ def test_read_only_artifacts_print_the_tables_and_evaluate_nothing(trained_cells
     assert not dmap.Artifacts(trained_cells).eval_path(dmap.Cell("hopper", "oracle", 0.3, 0), 0.3, 2).exists()
 
 
+def test_tables_that_cannot_be_written_are_printed_unless_the_user_named_the_directory(tmp_path, capsys):
+    tables = {"tab:simple_oracle": dmap.build_table("tab:simple_oracle", dmap.Artifacts(tmp_path), ["hopper"], [0.3],
+                                                    [0], "smoke", compare_paper=True)}
+    (tmp_path / "a_file").write_text("")
+    out = tmp_path / "a_file" / "tables"   # under a file: no directory can be made there
+    assert dmap._print_and_write_tables(tables, ["md", "csv"], out, False, True) is not None
+    printed = capsys.readouterr().out
+    assert "**tab:simple_oracle**" in printed and "paper verdicts: 0 of 0 tested agree; 1 untested" in printed
+    with pytest.raises(OSError):
+        dmap._print_and_write_tables(tables, ["md"], out, True, True)
+    assert dmap._print_and_write_tables(tables, ["md", "csv"], tmp_path / "t", True, True) is None
+    assert sorted(p.name for p in (tmp_path / "t").iterdir()) == ["simple_oracle.csv", "simple_oracle.md",
+                                                                  "verdicts.csv", "verdicts.md"]
+
+
 def _stand_in_cell(root, cell, profile="smoke", **overrides):
     """The files of a trained cell (config.json, policy.pt, meta.json) around made-up weights: what
     the tables check before they read its eval files. Returns the policy's checksum."""
