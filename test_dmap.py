@@ -294,17 +294,17 @@ def test_a_switched_body_is_seen_at_once_and_weighed_anew():
         env.step(np.zeros(env.action_space.shape, np.float32))
     u = env.unwrapped
     dmap.com_xy(env)
-    old_masses = u._masses[1].copy()
+    old_masses = u.link_masses().copy()
     history = env._obs()["history"]
     obs = env.set_morphology(np.full(len(dmap.ENV["hopper"].names), 0.4))
     np.testing.assert_array_equal(obs["state"], u.robot.calc_state().astype(np.float32))
     np.testing.assert_array_equal(obs["history"], history)
     dmap.com_xy(env)
     masses = [u._p.getDynamicsInfo(u.robot.objects[0], j)[0] for j in range(-1, u._p.getNumJoints(u.robot.objects[0]))]
-    np.testing.assert_allclose(u._masses[1], masses)
-    assert not np.allclose(u._masses[1], old_masses)       # thicker, longer limbs weigh more
+    np.testing.assert_allclose(u.link_masses(), masses)
+    assert not np.allclose(u.link_masses(), old_masses)    # thicker, longer limbs weigh more
     env.reset(seed=1)                                      # a reset reloads a body under that id too
-    assert "_masses" not in u.__dict__
+    assert u._masses is None
     env.close()
 
 
