@@ -3701,6 +3701,19 @@ def verdict(archs, paper_mark, diff, p, n):
             "archs": archs}
 
 
+def _caption_tail(paired, profile, envs, n_seeds, n_bodies, testset, compare_paper):
+    """What every table's caption says after its own words: the budget, the seeds and bodies,
+    what bold, m/s and the standing mark mean, and which bodies and paper values it shows."""
+    return (f" Profile `{profile}` ({_budget_words(profile, envs)}), {n_seeds} seed(s) x {n_bodies} test bodies per cell"
+            + (f"; bold: paired t-test p < {P_BOLD:g}. " if paired else ". ")
+            + f"m/s: the median forward speed of the test bodies; {STANDING_MARK}: standing, a median "
+            f"below {STANDING_SPEED} m/s (a return near 900 over 1000 steps is a body that stands still)."
+            + (" Test bodies: the paper's own (the authors' release), where our bodies are "
+               "built from their perturbation vectors." if testset == "paper" else "")
+            + (" In parentheses: the paper's value" + (", and ours − the paper's per body, with the p of "
+               "a paired t-test over the bodies." if testset == "paper" else ".") if compare_paper else ""))
+
+
 def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET_SIZE, compare_paper=False,
                 testset="ours"):
     """A table as {"label", "caption", "header", "rows"}; a row is its label, then (_cell(), bold)
@@ -3709,15 +3722,7 @@ def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET
     seeds = list(seeds)
     paper = paper_results() if compare_paper else {}
     bodies = paper_returns() if compare_paper and testset == "paper" else {}
-    caption_tail = (f" Profile `{profile}` ({_budget_words(profile, envs)}), "
-                    f"{len(seeds)} seed(s) x {n_bodies} test bodies per cell"
-                    + (f"; bold: paired t-test p < {P_BOLD:g}. " if label in PAIR_TABLES else ". ")
-                    + f"m/s: the median forward speed of the test bodies; {STANDING_MARK}: standing, a median "
-                    f"below {STANDING_SPEED} m/s (a return near 900 over 1000 steps is a body that stands still)."
-                    + (" Test bodies: the paper's own (the authors' release), where our bodies are "
-                       "built from their perturbation vectors." if testset == "paper" else "")
-                    + (" In parentheses: the paper's value" + (", and ours − the paper's per body, with the p of "
-                       "a paired t-test over the bodies." if bodies else ".") if compare_paper else ""))
+    caption_tail = _caption_tail(label in PAIR_TABLES, profile, envs, len(seeds), n_bodies, testset, compare_paper)
 
     def results(e, a, trained, tested, field="returns"):
         return artifacts.results(Point(e, a, trained), seeds, tested, n_bodies, profile, field, testset)
