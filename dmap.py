@@ -810,9 +810,11 @@ def write_testsets(force=False):
 def load_testset(env_name, sigma, testset="ours"):
     """The (100, n_params) test bodies and their checksum; a missing or edited file is an error."""
     path = testset_path(check_env_name(env_name), sigma, testset)
-    if not path.exists():
+    if not path.exists():   # a body added to ENV has none yet: `testsets` makes ours; the paper has none
         raise DmapError(f"test set {path.relative_to(ROOT)} is missing: restore it with "
-                        f"`git checkout -- artifacts/testsets` (regenerating changes every result)")
+                        f"`git checkout -- artifacts/testsets` (regenerating changes every result)"
+                        + ("; the authors' release has the paper's four bodies only" if testset == "paper" else
+                           "; a body new to dmap.py gets its own with `python dmap.py testsets`"))
     try:
         data = json.loads(path.read_text())
         names, bodies = tuple(data["parameter_names"]), data["bodies"]

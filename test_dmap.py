@@ -98,6 +98,10 @@ def test_a_new_body_is_one_record(monkeypatch):
     limbs = [spec.names.index(n) for n in spec.floor[0]]
     assert obs.shape == (spec.dims[0],) and info["morphology"][limbs].min() >= -0.3
     assert env.step(np.zeros(spec.dims[1], np.float32))[4]["morphology"].shape == (spec.dims[2],)
+    with pytest.raises(dmap.DmapError, match=r"cheetah_b_sigma0.3.json is missing.*`python dmap.py testsets`"):
+        dmap.load_testset("cheetah_b", 0.3)          # its own test bodies are made, not restored
+    with pytest.raises(dmap.DmapError, match="the authors' release has the paper's four bodies only"):
+        dmap.load_testset("cheetah_b", 0.3, "paper")
 
 
 # ---------------------------------------------------------------------------------------------
