@@ -3973,7 +3973,6 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
 
 # Each figure reads cached cells only (training happens in `train` / `reproduce --train`); the
 # analyses that need new episodes (attention, UMAP, sweep, adaptation) run the trained policies.
-FIGURES = ("curves", "intensity", "normalised", "attention", "umap", "limb_sweep", "adaptation", "bodies", "paper")
 NEEDS_ANT = ("limb_sweep",)   # the paper's single-limb sweep is of the Ant, whatever --envs says
 WINDOW = 30  # steps per speed average (paper §4.4)
 # Bodies per seed the analyses run: each is a 1000-step episode, and attention + UMAP + adaptation
@@ -4481,6 +4480,7 @@ def fig_paper(ctx):
 FIGURE_FUNCS = {"curves": fig_curves, "intensity": fig_intensity, "normalised": fig_normalised,
                 "attention": fig_attention, "umap": fig_umap, "limb_sweep": fig_limb_sweep,
                 "adaptation": fig_adaptation, "bodies": fig_bodies, "paper": fig_paper}
+FIGURES = tuple(FIGURE_FUNCS)
 
 
 # =============================================================================================
