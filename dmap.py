@@ -138,8 +138,15 @@ ARCH = {
     "dmap-ne": ArchSpec("DMAP-ne", "#98df8a", 2, weights_of="dmap", ablate=True),
 }
 ARCHS = tuple(ARCH)
-TRAINABLE = tuple(a for a, spec in ARCH.items() if spec.trainable)
-ENCODER_ARCHS = tuple(a for a, spec in ARCH.items() if spec.encoder)
+
+
+def archs_with(flag):
+    """The archs whose ArchSpec has `flag` set, in ARCH's order (for lists in help and errors too)."""
+    return tuple(a for a, spec in ARCH.items() if getattr(spec, flag))
+
+
+TRAINABLE = archs_with("trainable")
+ENCODER_ARCHS = archs_with("encoder")
 PAPER_ARCH_ORDER = tuple(sorted(ARCH, key=lambda a: ARCH[a].column))   # the paper's column order
 # What a config written before a key existed meant (those cells were trained that way).
 LEGACY_CONFIG = {"critic_loss": "mse", "per_priority": "max", "per_weights": "batch", "adam_eps": 1e-8,
@@ -1804,14 +1811,14 @@ class TrainConfig:
     time_limit: str = _option("Bootstrap at the 1000-step limit (default) or treat it as terminal (RLlib).",
                               choices=SAC_CHOICES["time_limit"], default="bootstrap")
     # networks and precision (precision and conv: per machine, HOW_IT_RUNS)
-    attention: str = _option(f"{'/'.join(a for a in ARCH if ARCH[a].attention)} only: the paper's formula (default) "
+    attention: str = _option(f"{'/'.join(archs_with('attention'))} only: the paper's formula (default) "
                              "or the authors' released computation.",
                              choices=ATTENTIONS, default=DEFAULT_ATTENTION)
-    precision: str = _option(f"Of the history encoders ({', '.join(a for a in ARCH if ARCH[a].bf16)}; batches of "
+    precision: str = _option(f"Of the history encoders ({', '.join(archs_with('bf16'))}; batches of "
                              f"{BF16_MIN_BATCH} or more). Default: bf16 where "
                              "the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
     conv: str = _option(f"How the history encoder's fp32 conv stack runs ({', '.join(ENCODER_ARCHS)}). Default: "
-                        f"banded GEMMs for {', '.join(a for a in ARCH if ARCH[a].banded)} on a CPU without native "
+                        f"banded GEMMs for {', '.join(archs_with('banded'))} on a CPU without native "
                         "bf16, else conv1d (Conv1d).", choices=CONVS)
     # RMA phase 2 (paper: "The morphology encoding can be regressed from experience"; the authors'
     # code): rounds x episodes gathered by the student, epochs over the growing set
@@ -1838,7 +1845,7 @@ class TrainConfig:
         settable = {f.name for f in dataclasses.fields(cls)} - {f.name for f in dataclasses.fields(Cell)} - {"profile"}
         unknown = {k for k in given if k not in settable or not applies(k, cell.arch)}
         if unknown:
-            only = {frozenset({"attention"}): f" (attention applies to {', '.join(a for a in ARCH if ARCH[a].attention)} only)",
+            only = {frozenset({"attention"}): f" (attention applies to {', '.join(archs_with('attention'))} only)",
                     frozenset({"conv"}): f" (conv applies to {', '.join(ENCODER_ARCHS)} only)"
                     }.get(frozenset(unknown), "")
             raise DmapError(f"unknown config keys {sorted(unknown)}{only}")
@@ -1863,7 +1870,7 @@ class TrainConfig:
         if self.precision == "bf16" and not ARCH[self.arch].bf16:
             why = (f"RMA phase 2 fits its adapter on batches of {self.rma_batch_size}, below bf16's {BF16_MIN_BATCH}"
                    if ARCH[self.arch].phase2 else "it has no history encoder")
-            raise DmapError(f"--precision bf16 applies to {' and '.join(a for a in ARCH if ARCH[a].bf16)}, "
+            raise DmapError(f"--precision bf16 applies to {' and '.join(archs_with('bf16'))}, "
                             f"not {self.arch}: {why}")
         if self.precision == "bf16" and self.batch_size < BF16_MIN_BATCH:
             raise DmapError(f"--precision bf16 runs batches of at least {BF16_MIN_BATCH} in bf16; --batch-size "
@@ -3615,12 +3622,12 @@ GRID_TABLES = {  # label: (train sigma or None for IID, caption)
     "tab:ood_sigma_05": (0.5, "OOD performance for all architectures (train σ 0.5), as mean ± SEM."),
 }
 TABLES = tuple(PAIR_TABLES) + tuple(GRID_TABLES)
+FORMATS = ("md", "tex", "csv")
 
 
 def tables_of(sigmas):
     """The tables a grid of these train σ fills: a train σ's OOD table is all — without it."""
     return [label for label in TABLES if GRID_TABLES.get(label, (None,))[0] in (None, *sigmas)]
-FORMATS = ("md", "tex", "csv")
 
 
 def versus_paper(ours, theirs):
@@ -4579,7 +4586,7 @@ def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"
             lines.append(f"conv fp32 {env_name:7s} {arch:4s} {path:7s}: conv1d {r['conv1d']:8.1f}/s, banded "
                          f"{r['banded']:8.1f}/s = {r['banded'] / r['conv1d']:.2f}x")
         lines.append(f"conv fp32 {env_name:7s} {arch:4s}: this CPU's rule picks {default_conv(arch)} "
-                     f"(banded where native bf16 is missing, for {', '.join(a for a in ARCH if ARCH[a].banded)})")
+                     f"(banded where native bf16 is missing, for {', '.join(archs_with('banded'))})")
     return lines
 
 
