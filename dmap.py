@@ -3750,12 +3750,14 @@ def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET
                 res = [results(e, a, sigma, sigma) for a in archs]
                 diff, p, n = paired_test(*res) if all(res) else (float("nan"), float("nan"), 0)
                 best = int(diff > 0)   # the arm the test favours (its seeds may be fewer than a cell's)
-                row += [(cell(e, a, sigma, sigma), p < P_BOLD and i == best) for i, a in enumerate(archs)]
+                cells = [cell(e, a, sigma, sigma) for a in archs]
+                row += [(c, p < P_BOLD and i == best) for i, c in enumerate(cells)]
                 if n:
                     tests.append(f"{ENV[e].label} σ = {sigma}: {ARCH[archs[1]].label} − {ARCH[archs[0]].label} = "
                                  f"{diff:+.0f} per body, p = {p:.2g} ({n} seed(s) paired)")
                 if (label, e, sigma) in marks:
-                    verdicts.append(verdict(archs, marks[label, e, sigma], diff, p, n) | {"env": e, "sigma": sigma})
+                    verdicts.append(verdict(archs, marks[label, e, sigma], diff, p, n)
+                                    | {"env": e, "sigma": sigma, "speeds": [c["speed"] for c in cells]})
             rows.append(row)
         table = {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows, "tests": tests}
         return table | ({"verdicts": verdicts, "near_paper": near_paper(rows)} if compare_paper else {})
@@ -3787,7 +3789,13 @@ def verdict_text(v):
 
 
 VERDICT_COLUMNS = ("body", "σ", "table", "paper (p < 0.001)", "ours", "difference", "per body", "p", "seeds",
-                   "verdict")
+                   "m/s", "verdict")
+
+
+def _speed_text(s):
+    """A cell's median test-body speed for the scorecard, marked where it stands: a verdict
+    between two standing cells compares balance, not gaits."""
+    return MISSING if s is None else f"{round(s, 2) + 0.0:.2f}" + (f" {STANDING_MARK}" if s < STANDING_SPEED else "")
 
 
 def verdict_rows(tables):
@@ -3801,7 +3809,8 @@ def verdict_rows(tables):
             rows.append((ENV_NAMES.index(v["env"]), v["sigma"], [
                 ENV[v["env"]].label, v["sigma"], t["label"], _mark(v["archs"], v["paper"]),
                 _mark(v["archs"], v["ours"]) if tested else "untested", f"{second} − {first}",
-                v["diff"] if tested else None, v["p"] if tested else None, v["n"], v["agreement"]]))
+                v["diff"] if tested else None, v["p"] if tested else None, v["n"],
+                v["speeds"][::-1] if tested else None, v["agreement"]]))   # speeds: A, B of "A − B"
     return [row for *_, row in sorted(rows, key=lambda r: r[:2])]   # a stable sort keeps the tables' order
 
 
@@ -3819,17 +3828,21 @@ def render_verdicts(tables, fmt):
     if fmt == "csv":
         buf = io.StringIO()
         writer = csv.writer(buf)
-        writer.writerow(VERDICT_COLUMNS)
-        for *head, diff, p, n, agreement in rows:   # numbers as numbers; untested: empty
-            writer.writerow([*head, *(["", ""] if diff is None else [f"{diff:.2f}", f"{p:.3g}"]), n, agreement])
+        writer.writerow(VERDICT_COLUMNS[:-2] + ("m/s A", "m/s B", "verdict"))   # difference: A − B
+        for *head, diff, p, n, speeds, agreement in rows:   # numbers as numbers; untested or missing: empty
+            numbers = ["", ""] if diff is None else [f"{diff:.2f}", f"{p:.3g}"]
+            speeds = ["" if s is None else f"{s:.3f}" for s in speeds or (None, None)]
+            writer.writerow([*head, *numbers, n, *speeds, agreement])
         return buf.getvalue()
     lines = ["**The paper's verdicts against ours**: each mark of the paper's two-arch tables (bold: a "
              f"paired t-test at p < {P_BOLD:g}; unmarked: no difference) beside our paired t-test of the "
-             "same two archs over the test bodies, on per-body means over the seeds both have.", "",
+             "same two archs over the test bodies, on per-body means over the seeds both have; m/s: "
+             f"each cell's median test-body speed, in the difference's order ({STANDING_MARK}: it stands).", "",
              "| " + " | ".join(VERDICT_COLUMNS) + " |", "|" + "---|" * len(VERDICT_COLUMNS)]
-    for *head, diff, p, n, agreement in rows:
+    for *head, diff, p, n, speeds, agreement in rows:
         numbers = ["", ""] if diff is None else [f"{diff:+.0f}", f"{p:.2g}"]
-        lines.append("| " + " | ".join(map(str, [*head, *numbers, n, agreement])) + " |")
+        speeds = "" if speeds is None else " / ".join(map(_speed_text, speeds))
+        lines.append("| " + " | ".join(map(str, [*head, *numbers, n, speeds, agreement])) + " |")
     return "\n".join(lines + ["", verdict_summary(tables)]) + "\n"
 
 
