@@ -2809,43 +2809,57 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
     envs = [make_env(env_name, max_episode_steps=max_episode_steps) for _ in range(n)]
     obs = [env.reset(seed=EVAL_SEED + int(i), options={"morphology": p})[0]
            for env, p, i in zip(envs, bodies, indices)]
-    morphology = torch.zeros(batch, bodies.shape[1])
-    morphology[:n] = torch.as_tensor(bodies, dtype=torch.float32)
     padded = {key: torch.zeros((batch,) + value.shape) for key, value in obs[0].items()}
-    returns, lengths, live = np.zeros(n), np.zeros(n, np.int64), np.ones(n, bool)
-    distances, speeds = np.zeros(n), np.zeros(n)
+    padded["morphology"] = torch.zeros(batch, bodies.shape[1])
+    padded["morphology"][:n] = torch.as_tensor(bodies, dtype=torch.float32)
+    out = {"returns": np.zeros(n), "lengths": np.zeros(n, np.int64), "distances": np.zeros(n), "speeds": np.zeros(n)}
+    live = np.ones(n, bool)
     tracer = Tracer(envs) if trace else None
-    kwargs = {"ablate": True} if ablate else {}
     try:
         t = 0
         while live.any():
             if switch is not None and t == switch[0]:
-                for i in np.flatnonzero(live):
-                    obs[i] = envs[i].set_morphology(switch[1][i])
-                    if tracer:
-                        tracer.switched(i)
-                morphology[:n] = torch.as_tensor(np.asarray(switch[1][:n]), dtype=torch.float32)
-            for key in padded:
-                padded[key][:n] = torch.as_tensor(np.stack([o[key] for o in obs]))
-            with torch.no_grad():   # one policy call for every body
-                mean, _, extra = actor(pick(dict(padded, morphology=morphology), actor), **kwargs)
-            action = torch.tanh(mean[:n]).numpy()
+                _switch_bodies(envs, obs, live, switch[1][:n], padded["morphology"], tracer)
+            action, extra = _act_on_all(actor, padded, obs, n, ablate)
             for i in np.flatnonzero(live):
-                if tracer:
-                    tracer.acting(i, obs[i], action[i], extra)
-                obs[i], reward, terminated, truncated, info = envs[i].step(action[i])
-                returns[i] += reward
-                lengths[i] += 1
-                distances[i], speeds[i] = info["distance"], info["speed"]
-                live[i] = not (terminated or truncated)
-                if tracer:
-                    tracer.stepped(i, reward)
+                live[i] = _step_body(envs[i], i, obs, action[i], extra, out, tracer)
             t += 1
     finally:
         for env in envs:
             env.close()
-    out = {"returns": returns, "lengths": lengths, "distances": distances, "speeds": speeds}
     return out | ({"traces": tracer.result()} if tracer else {})
+
+
+def _switch_bodies(envs, obs, live, new_bodies, morphology, tracer):
+    """evaluate_bodies' mid-episode switch: each live env takes its new body at once."""
+    for i in np.flatnonzero(live):
+        obs[i] = envs[i].set_morphology(new_bodies[i])
+        if tracer:
+            tracer.switched(i)
+    morphology[:len(new_bodies)] = torch.as_tensor(np.asarray(new_bodies), dtype=torch.float32)
+
+
+def _act_on_all(actor, padded, obs, n, ablate):
+    """One policy call for every body (rows past n are padding): (tanh(mean) for the n bodies, extra)."""
+    for key in padded.keys() - {"morphology"}:
+        padded[key][:n] = torch.as_tensor(np.stack([o[key] for o in obs]))
+    with torch.no_grad():
+        mean, _, extra = actor(pick(padded, actor), **({"ablate": True} if ablate else {}))
+    return torch.tanh(mean[:n]).numpy(), extra
+
+
+def _step_body(env, i, obs, action, extra, out, tracer):
+    """Body i takes its action; its return, length and final distance and speed add up in `out`.
+    Returns whether its episode goes on."""
+    if tracer:
+        tracer.acting(i, obs[i], action, extra)
+    obs[i], reward, terminated, truncated, info = env.step(action)
+    out["returns"][i] += reward
+    out["lengths"][i] += 1
+    out["distances"][i], out["speeds"][i] = info["distance"], info["speed"]
+    if tracer:
+        tracer.stepped(i, reward)
+    return not (terminated or truncated)
 
 
 def trace_bodies(actor, env_name, bodies, max_steps, switch_bodies=None):
