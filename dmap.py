@@ -2217,6 +2217,20 @@ class Artifacts:
                         for p in created:
                             p.rmdir()
 
+    def training_now(self, cell):
+        """Whether a trainer holds cell's lock at this moment (a stopped run holds none). The shared
+        lock taken to ask is released at once."""
+        import fcntl
+        try:
+            with open(self.dir(cell) / ".lock") as f:
+                try:
+                    fcntl.flock(f, fcntl.LOCK_SH | fcntl.LOCK_NB)
+                except BlockingIOError:
+                    return True
+                return False
+        except FileNotFoundError:
+            return False
+
     def intact(self, cell):
         """(meta.json, config.json) of the weights `cell` evaluates (dmap-ne: the dmap cell's),
         checked: policy.pt is the one meta.json names and this cell's, and an RMA cell's Oracle is
@@ -3283,6 +3297,76 @@ def training_progress(d, cfg):
                 f"student return {row['student_return']:.0f}")
     return (f"{row['env_step']:,.0f} of {cfg.env_steps:,} env steps, {row['updates']:,.0f} updates, "
             f"{row['wall_s'] / 3600:.1f} h; training return {row['train_return']:.0f}, {row['train_speed']:.2f} m/s")
+
+
+CELL_COLUMNS = ("cell", "state", "profile", "env_steps", "updates", "wall_s", "cpu", "precision, conv", "evaluated")
+
+
+def cell_rows(artifacts):
+    """Every cell under artifacts, a dict of CELL_COLUMNS each: how it was trained (from its
+    meta.json; a run in progress or stopped: from the last row of its curve), and the test sets
+    and test σ it is evaluated on (by the policy it now holds). What a README's cost table and a
+    user's "how far is my grid" both read; None where a value does not apply."""
+    rows = []
+    for d in artifacts.cell_dirs():
+        cell = Artifacts.cell_at(d)
+        source = cell.source
+        row = dict.fromkeys(CELL_COLUMNS) | {"cell": cell.label}
+        meta, problem = artifacts.meta(source), artifacts.problem(cell)
+        if meta is None:
+            curve = last_curve_row(artifacts.dir(source)) if Artifacts.files(artifacts.dir(source)).checkpoint.exists() \
+                else None
+            done = None if curve is None else f"{curve['env_step']:,.0f} env steps" if "env_step" in curve.dtype.names \
+                else f"RMA phase 2 round {curve['round'] + 1:.0f}"
+            now = artifacts.training_now(source)
+            rows.append(row | {"state": "broken: " + problem if problem else f"training now: {done}" if now and done
+                               else "training now" if now else "not trained" if not done
+                               else f"stopped at {done}: its train command resumes it",
+                               "wall_s": None if curve is None else float(curve["wall_s"])})
+            continue
+        how, on = artifacts.how_it_ran(source), meta.get("machine")
+        rows.append(row | {
+            "state": "trained" + (f" ({ARCH[source.arch].label}'s weights)" if source != cell else ""),
+            "profile": meta.get("profile"), "env_steps": meta["env_steps"], "updates": meta["updates"],
+            "wall_s": meta["wall_s"],
+            "cpu": f"{on['cpu_model']}, {on['torch_cpu_capability']}" if on else
+            "not recorded" + ("; native bf16" if how.get("precision") == "bf16" else ""),
+            "precision, conv": ", ".join(how[k] for k in HOW_IT_RUNS if k in how),
+            "evaluated": _evaluated_on(artifacts, cell, meta["policy_sha256"])})
+    return rows
+
+
+def render_cells(rows, fmt):
+    """cell_rows() as CSV (numbers as numbers, wall_s in seconds) or as a Markdown table."""
+    if fmt == "csv":
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, CELL_COLUMNS)
+        writer.writeheader()
+        writer.writerows(rows)
+        return buf.getvalue()
+
+    def md(r):
+        steps = "" if r["env_steps"] is None else f"{r['env_steps']:,} / {r['updates']:,}"
+        wall = "" if r["wall_s"] is None else f"{r['wall_s'] / 3600:.2f} h"
+        return [r["cell"], r["state"], r["profile"] or "", steps, wall, r["cpu"] or "", r["precision, conv"] or "",
+                r["evaluated"] or ""]
+    header = ["cell", "state", "profile", "env steps / updates", "wall time", "CPU", "precision, conv", "evaluated"]
+    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+                     + ["| " + " | ".join(md(r)) + " |" for r in rows]) + "\n"
+
+
+def _evaluated_on(artifacts, cell, policy_sha256):
+    """The test sets and test σ of cell's eval files that count (intact, of the policy it holds):
+    "ours: 0.1, 0.3, 0.5, 0.7; paper (5 bodies): 0.3", or "no"."""
+    found = {}
+    for path in artifacts.dir(cell).glob(Artifacts.EVALS):
+        if (m := Artifacts.EVAL_NAME.fullmatch(path.name)) is None:
+            continue
+        t, n, testset = float(m.group(1)), int(m.group(2) or TESTSET_SIZE), m.group(3) or "ours"
+        if artifacts.evaluated(cell, t, n, testset, policy_sha256) is not None:
+            found.setdefault((TESTSETS.index(testset), -n, testset), []).append(t)
+    return "; ".join(testset + ("" if n == -TESTSET_SIZE else f" ({-n} bodies)") + ": "
+                     + ", ".join(f"{t:g}" for t in sorted(ts)) for (_, n, testset), ts in sorted(found.items())) or "no"
 
 
 @contextlib.contextmanager
@@ -5044,6 +5128,19 @@ def verify(n_bodies, jobs, artifacts):
     click.echo(f"verify: {failed} failure(s), {time.perf_counter() - t0:.0f} s")
     if failed:
         raise DmapError(f"verify found {failed} failure(s) (lines starting FAIL above)")
+
+
+@cli.command()
+@click.option("--format", "fmt", type=click.Choice(["md", "csv"]), default="md", show_default=True)
+@ARTIFACTS_OPTION
+def cells(fmt, artifacts):
+    """Every cached cell: its profile, env steps and updates, wall time, CPU, precision and conv
+    (from its meta.json), how far a stopped run got, and where it is evaluated.
+
+    Example: python dmap.py cells --format csv > cells.csv
+    """
+    check_artifacts(artifacts)
+    click.echo(render_cells(cell_rows(Artifacts(artifacts)), fmt), nl=False)
 
 
 def _print_and_write_tables(tables, formats, out, out_given, compare_paper):

@@ -1737,6 +1737,39 @@ def test_a_stopped_run_is_priced_for_what_it_has_left(tmp_path):
     assert "hopper/simple/sigma0.3/seed0 resumes from its checkpoint: 400,000 of 1,000,000 env steps" in out.stdout
 
 
+def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_evaluated(tmp_path, tiny_grid):
+    shutil.copytree(tiny_grid[0], tmp_path, dirs_exist_ok=True)
+    artifacts = dmap.Artifacts(tmp_path)
+    stopped, running = dmap.Cell("hopper", "simple", 0.3, 5), dmap.Cell("hopper", "simple", 0.3, 6)
+    for cell in (stopped, running):   # a run's curve beside its checkpoint
+        d = artifacts.dir(cell)
+        d.mkdir(parents=True)
+        (d / "curve.csv").write_text(",".join(dmap.CURVE_COLUMNS) + "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n")
+        (d / "checkpoint.pt").write_bytes(b"a stand-in: only its presence is read")
+    broken = artifacts.dir(dmap.Cell("hopper", "oracle", 0.3, 1))
+    (broken / "policy.pt").write_bytes(b"not the policy meta.json names")
+    with artifacts.lock(running, log=lambda *_: None):
+        rows = {r["cell"]: r for r in dmap.cell_rows(artifacts)}
+    assert not artifacts.training_now(running)   # the lock went with its holder
+    meta = json.loads((artifacts.dir(dmap.Cell("hopper", "simple", 0.3, 0)) / "meta.json").read_text())
+    assert rows["hopper/simple/sigma0.3/seed0"] | {"cpu": None} == {
+        "cell": "hopper/simple/sigma0.3/seed0", "state": "trained", "profile": "smoke", "env_steps": meta["env_steps"],
+        "updates": meta["updates"], "wall_s": meta["wall_s"], "cpu": None, "precision, conv": "fp32",
+        "evaluated": "ours (3 bodies): 0.1, 0.3, 0.5, 0.7"}
+    assert rows["hopper/simple/sigma0.3/seed0"]["cpu"] == "{cpu_model}, {torch_cpu_capability}".format(**dmap.machine())
+    assert rows[stopped.label]["state"] == "stopped at 400,000 env steps: its train command resumes it"
+    assert rows[running.label]["state"] == "training now: 400,000 env steps" and rows[running.label]["wall_s"] == 7200
+    assert rows["hopper/oracle/sigma0.3/seed1"]["state"].startswith("broken: ") and "policy.pt" in rows[
+        "hopper/oracle/sigma0.3/seed1"]["state"]
+    out = run_here("cells", "--artifacts", str(tmp_path))
+    assert out.returncode == 0, out.stderr
+    assert f"| hopper/simple/sigma0.3/seed0 | trained | smoke | {meta['env_steps']:,} / {meta['updates']:,} | " in out.stdout
+    parsed = list(csv_module.DictReader(io.StringIO(run_here("cells", "--format", "csv", "--artifacts",
+                                                             str(tmp_path)).stdout)))
+    assert tuple(parsed[0]) == dmap.CELL_COLUMNS and len(parsed) == len(rows)
+    assert next(r for r in parsed if r["cell"] == stopped.label)["wall_s"] == "7200.0"
+
+
 def test_the_grid_runs_what_is_left_to_train_longest_first(tmp_path):
     """A trained cell only evaluates, so it goes after the ones still to train, whatever its arch;
     a measured wall time orders its kind; RMA and DMAP-ne wait for the cells they read."""
