@@ -3072,8 +3072,8 @@ def _reevaluate(args):
 
 # =============================================================================================
 # 10. The reproduce grid
-# Owns the plan of a grid (what is missing, what it costs) and its executors (local pool, Ray),
-# stopped as a whole by a signal. Uses sections 1-9.
+# Owns the plan of a grid (what is cached, what is missing, what it costs) and its executors
+# (local pool, Ray), stopped as a whole by a signal. Uses sections 1-9.
 # =============================================================================================
 
 
