@@ -3319,9 +3319,9 @@ def cell_rows(artifacts):
             done = None if curve is None else f"{curve['env_step']:,.0f} env steps" if "env_step" in curve.dtype.names \
                 else f"RMA phase 2 round {curve['round'] + 1:.0f}"
             now = artifacts.training_now(source)
-            rows.append(row | {"state": "broken: " + problem if problem else f"training now: {done}" if now and done
-                               else "training now" if now else "not trained" if not done
-                               else f"stopped at {done}: its train command resumes it",
+            rows.append(row | {"state": "broken: " + problem if problem else f"training now: {done} in its curve"
+                               if now and done else "training now" if now else "not trained" if not done
+                               else f"stopped: {done} in its curve; its train command resumes it",
                                "wall_s": None if curve is None else float(curve["wall_s"])})
             continue
         how, on = artifacts.how_it_ran(source), meta.get("machine")

@@ -1757,8 +1757,8 @@ def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_eval
         "updates": meta["updates"], "wall_s": meta["wall_s"], "cpu": None, "precision, conv": "fp32",
         "evaluated": "ours (3 bodies): 0.1, 0.3, 0.5, 0.7"}
     assert rows["hopper/simple/sigma0.3/seed0"]["cpu"] == "{cpu_model}, {torch_cpu_capability}".format(**dmap.machine())
-    assert rows[stopped.label]["state"] == "stopped at 400,000 env steps: its train command resumes it"
-    assert rows[running.label]["state"] == "training now: 400,000 env steps" and rows[running.label]["wall_s"] == 7200
+    assert rows[stopped.label]["state"] == "stopped: 400,000 env steps in its curve; its train command resumes it"
+    assert rows[running.label]["state"] == "training now: 400,000 env steps in its curve" and rows[running.label]["wall_s"] == 7200
     assert rows["hopper/oracle/sigma0.3/seed1"]["state"].startswith("broken: ") and "policy.pt" in rows[
         "hopper/oracle/sigma0.3/seed1"]["state"]
     out = run_here("cells", "--artifacts", str(tmp_path))
