@@ -3316,12 +3316,7 @@ def cell_rows(artifacts):
         if meta is None:
             curve = last_curve_row(artifacts.dir(source)) if Artifacts.files(artifacts.dir(source)).checkpoint.exists() \
                 else None
-            done = None if curve is None else f"{curve['env_step']:,.0f} env steps" if "env_step" in curve.dtype.names \
-                else f"RMA phase 2 round {curve['round'] + 1:.0f}"
-            now = artifacts.training_now(source)
-            rows.append(row | {"state": "broken: " + problem if problem else f"training now: {done} in its curve"
-                               if now and done else "training now" if now else "not trained" if not done
-                               else f"stopped: {done} in its curve; its train command resumes it",
+            rows.append(row | {"state": _untrained_state(problem, artifacts.training_now(source), curve),
                                "wall_s": None if curve is None else float(curve["wall_s"])})
             continue
         how, on = artifacts.how_it_ran(source), meta.get("machine")
@@ -3334,6 +3329,18 @@ def cell_rows(artifacts):
             "precision, conv": ", ".join(how[k] for k in HOW_IT_RUNS if k in how),
             "evaluated": _evaluated_on(artifacts, cell, meta["policy_sha256"])})
     return rows
+
+
+def _untrained_state(problem, now, curve):
+    """cell_rows' state of a cell with no finished run: broken (why), training now or stopped
+    (how far its curve got: SAC's env steps, RMA phase 2's round), or not trained."""
+    if problem:
+        return "broken: " + problem
+    done = None if curve is None else f"{curve['env_step']:,.0f} env steps" if "env_step" in curve.dtype.names \
+        else f"RMA phase 2 round {curve['round'] + 1:.0f}"
+    if now:
+        return "training now" + (f": {done} in its curve" if done else "")
+    return f"stopped: {done} in its curve; its train command resumes it" if done else "not trained"
 
 
 def render_cells(rows, fmt):
