@@ -4552,31 +4552,42 @@ def fig_bodies(ctx):
 VERDICT_COLORS = {"agree": "#2ca02c", "disagree": "#d62728", "untested": "#dddddd"}
 
 
+BODY_MARKERS = ("o", "s", "^", "D", "v", "P")   # fig_paper's scatter: one per body, in --envs order
+
+
 def fig_paper(ctx):
     """Ours against the paper: left, each (env, train σ, test σ, arch) that has cells, our mean
     return against the paper's, with the diagonal and a ±10 % band; right, the verdict grid of
     the four two-arch tables (every env and σ) coloured agree / disagree / untested."""
     plt = _plt()
     fig, (ax, grid) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1, 1.5]})
-    paper, artifacts, points = paper_results(), ctx["artifacts"], 0
-    for arch in PAPER_ARCH_ORDER:
-        xy = [(paper[e, sigma, t, arch][0], mean_sem(r)[0])
-              for e in ctx["envs"] for sigma in ctx["sigmas"] for t in SIGMAS_TEST if (e, sigma, t, arch) in paper
-              if (r := artifacts.results(Point(e, arch, sigma), ctx["seeds"], t, ctx["n_bodies"], ctx["profile"]))]
-        if xy:
-            ax.scatter(*zip(*xy), s=14, color=ARCH[arch].color, label=ARCH[arch].label)
-            points += len(xy)
+    paper, artifacts, points, labelled = paper_results(), ctx["artifacts"], 0, set()
+    marker = {e: BODY_MARKERS[i % len(BODY_MARKERS)] for i, e in enumerate(ctx["envs"])}
+    for arch in PAPER_ARCH_ORDER:   # colour: the arch; marker: the body
+        for e in ctx["envs"]:
+            xy = [(paper[e, sigma, t, arch][0], mean_sem(r)[0])
+                  for sigma in ctx["sigmas"] for t in SIGMAS_TEST if (e, sigma, t, arch) in paper
+                  if (r := artifacts.results(Point(e, arch, sigma), ctx["seeds"], t, ctx["n_bodies"], ctx["profile"]))]
+            if xy:
+                ax.scatter(*zip(*xy), s=14, color=ARCH[arch].color, marker=marker[e])
+                labelled.add(arch)
+                points += len(xy)
     if not points:
         raise MissingCells(f"ours against the paper: no evaluated cells of {', '.join(ctx['envs'])} at σ "
                            f"{', '.join(map(str, ctx['sigmas']))} (python dmap.py reproduce --train ... fills them)")
     top = max(c.get_offsets().max() for c in ax.collections) * 1.05
     line = np.array([0.0, top])
-    ax.fill_between(line, (1 - NEAR_PAPER) * line, (1 + NEAR_PAPER) * line, color="k", alpha=0.08, lw=0,
-                    label=f"±{NEAR_PAPER:.0%}")
+    band = ax.fill_between(line, (1 - NEAR_PAPER) * line, (1 + NEAR_PAPER) * line, color="k", alpha=0.08, lw=0,
+                           label=f"±{NEAR_PAPER:.0%}")
     ax.plot(line, line, "k--", lw=0.6)
     ax.set(xlim=(min(0, ax.get_xlim()[0]), top), ylim=(min(0, ax.get_ylim()[0]), top), xlabel="the paper's mean return",
            ylabel="our mean return", title=f"Every cell with results ({points}), profile {ctx['profile']}")
-    legend(ax, fontsize=6, loc="upper left")
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+    handles = [Patch(color=ARCH[a].color, label=ARCH[a].label) for a in PAPER_ARCH_ORDER if a in labelled]
+    if len(ctx["envs"]) > 1:   # colour: the arch; a grey marker: the body
+        handles += [Line2D([], [], ls="", marker=marker[e], color="0.4", label=ENV[e].label) for e in ctx["envs"]]
+    ax.legend(handles=handles + [band], fontsize=6, loc="upper left")
     marked = {(e, sigma) for _, e, sigma in paper_marks()}   # the paper's bodies: a body it lacks has no column
     columns = [(e, sigma) for e in ENV_NAMES for sigma in SIGMAS_TRAIN if (e, sigma) in marked]
     rows = []

@@ -1577,8 +1577,10 @@ def test_a_body_the_paper_lacks_is_one_record_with_no_paper_marks(tmp_path, monk
     assert [(v["env"], v["paper"], v["ours"]) for v in table["verdicts"]] == [("hopper", "tcn", "dmap")]
     ctx = {"artifacts": dmap.Artifacts(tmp_path), "profile": "smoke", "envs": ["hopper_b", "hopper"], "sigmas": [0.3],
            "seeds": [0, 1], "n_bodies": 100}
-    grid = dmap.fig_paper(ctx).axes[1]
+    scatter, grid = dmap.fig_paper(ctx).axes
     assert len(grid.get_xticklabels()) == 4 * 3 and "Hopper" in grid.get_xticklabels()[0].get_text()
+    # the legend: a colour per arch drawn, a marker per body asked, the ±10 % band
+    assert [t.get_text() for t in scatter.get_legend().get_texts()] == ["DMAP", "TCN", "Hopper", "Hopper", "±10%"]
 
 
 def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
