@@ -1,6 +1,6 @@
 # Reviewer image: the pinned requirements (CPU torch) and the repository, run as a non-root user.
 #   docker build -t dmap .
-#   docker run --rm dmap            # prints the Hopper σ=0.3 tables from the committed artifacts
+#   docker run --rm dmap            # the σ=0.3 tables of all four bodies and the scorecard against the paper
 # Train into the host's artifacts (README, "Docker"):
 #   docker run --rm --user "$(id -u):$(id -g)" -v "$PWD/artifacts:/home/dmap/app/artifacts" dmap \
 #     python dmap.py reproduce --envs hopper --sigmas 0.3 --seeds 0-2 --train --jobs 2
@@ -40,4 +40,5 @@ RUN python -c "import sys, torch; torch.version.cuda is None or sys.exit(f'torch
 COPY --chown=dmap:dmap . .
 USER 1000:1000
 
-CMD ["python", "dmap.py", "reproduce", "--envs", "hopper", "--sigmas", "0.3", "--seeds", "0-2", "--out", "/tmp/tables"]
+CMD ["python", "dmap.py", "reproduce", "--envs", "ant,half_cheetah,walker,hopper", "--sigmas", "0.3", "--seeds", "0-2", \
+     "--compare-paper", "--out", "/tmp/tables"]

@@ -2325,6 +2325,17 @@ def test_verify_is_bit_for_bit_on_the_cpu_that_evaluated_and_statistical_elsewhe
     assert ok and "written on Another CPU, re-evaluated here: mean difference +0.0 ± 0.0 over 2 bodies" in line
 
 
+def test_the_images_default_command_prints_the_scorecard_from_the_committed_artifacts(tmp_path):
+    dockerfile = (dmap.ROOT / "Dockerfile").read_text()
+    cmd = json.loads(dockerfile.split("\nCMD ", 1)[1].replace("\\\n", ""))
+    assert cmd[:3] == ["python", "dmap.py", "reproduce"] and cmd[-2:] == ["--out", "/tmp/tables"]
+    out = subprocess.run([sys.executable, str(dmap.ROOT / "dmap.py"), *cmd[2:-1], str(tmp_path)], capture_output=True,
+                         text=True, timeout=300, cwd=dmap.ROOT)
+    assert out.returncode == 0, out.stderr
+    assert "| Ant σ=0.3 |" in out.stdout and "| Hopper σ=0.3 |" in out.stdout and "paper verdicts: " in out.stdout
+    assert (tmp_path / "verdicts.md").exists()
+
+
 def test_dockerfile_runs_the_readmes_install_line():
     readme, dockerfile = (dmap.ROOT / "README.md").read_text(), (dmap.ROOT / "Dockerfile").read_text()
     runs = [line.split("RUN ", 1)[1].strip() for line in dockerfile.splitlines() if line.startswith("RUN pip")]
