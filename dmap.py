@@ -3808,11 +3808,14 @@ def near_paper(rows):
 def verdict(archs, paper_mark, diff, p, n):
     """One two-arch comparison against the paper's bold mark: {"paper", "ours": the arch a paired
     t-test finds better at p < P_BOLD, or None for no difference; "agreement": agree, disagree or
-    untested (no paired cells); "diff", "p", "n"}."""
+    untested (no paired cells); "diff", "p", "n"; "direction": where the paper has a winner,
+    "same" if our difference favours it (at any p), else "opposite"}."""
     ours = (archs[int(diff > 0)] if p < P_BOLD else None) if n else None
     agreement = "untested" if not n else "agree" if ours == paper_mark else "disagree"
+    # where the paper has a winner: does our difference point its way, significant or not
+    direction = None if not n or paper_mark is None else "same" if archs[int(diff > 0)] == paper_mark else "opposite"
     return {"paper": paper_mark, "ours": ours, "agreement": agreement, "diff": diff, "p": p, "n": n,
-            "archs": archs}
+            "archs": archs, "direction": direction}
 
 
 def _caption_tail(paired, profile, envs, n_seeds, n_bodies, testset, compare_paper):
@@ -3894,7 +3897,7 @@ def verdict_text(v):
 
 
 VERDICT_COLUMNS = ("body", "σ", "table", "paper (p < 0.001)", "ours", "difference", "per body", "p", "seeds",
-                   "m/s", "verdict")
+                   "m/s", "verdict", "direction")
 
 
 def _speed_text(s):
@@ -3915,7 +3918,7 @@ def verdict_rows(tables):
                 ENV[v["env"]].label, v["sigma"], t["label"], _mark(v["archs"], v["paper"]),
                 _mark(v["archs"], v["ours"]) if tested else "untested", f"{second} − {first}",
                 v["diff"] if tested else None, v["p"] if tested else None, v["n"],
-                v["speeds"][::-1] if tested else None, v["agreement"]]))   # speeds: A, B of "A − B"
+                v["speeds"][::-1] if tested else None, v["agreement"], v["direction"] or ""]))   # speeds: A, B of "A − B"
     return [row for *_, row in sorted(rows, key=lambda r: r[:2])]   # a stable sort keeps the tables' order
 
 
@@ -3933,21 +3936,23 @@ def render_verdicts(tables, fmt):
     if fmt == "csv":
         buf = io.StringIO()
         writer = csv.writer(buf)
-        writer.writerow(VERDICT_COLUMNS[:-2] + ("m/s A", "m/s B", "verdict"))   # difference: A − B
-        for *head, diff, p, n, speeds, agreement in rows:   # numbers as numbers; untested or missing: empty
+        writer.writerow(VERDICT_COLUMNS[:-3] + ("m/s A", "m/s B") + VERDICT_COLUMNS[-2:])   # difference: A − B
+        for *head, diff, p, n, speeds, agreement, direction in rows:   # numbers as numbers; untested: empty
             numbers = ["", ""] if diff is None else [f"{diff:.2f}", f"{p:.3g}"]
             speeds = ["" if s is None else f"{s:.3f}" for s in speeds or (None, None)]
-            writer.writerow([*head, *numbers, n, *speeds, agreement])
+            writer.writerow([*head, *numbers, n, *speeds, agreement, direction])
         return buf.getvalue()
     lines = ["**The paper's verdicts against ours**: each mark of the paper's two-arch tables (bold: a "
              f"paired t-test at p < {P_BOLD:g}; unmarked: no difference) beside our paired t-test of the "
              "same two archs over the test bodies, on per-body means over the seeds both have; m/s: "
-             f"each cell's median test-body speed, in the difference's order ({STANDING_MARK}: it stands).", "",
+             f"each cell's median test-body speed, in the difference's order ({STANDING_MARK}: it stands); "
+             "direction: where the paper has a winner, whether our difference favours it (same) or the other "
+             "arch (opposite), at any p.", "",
              "| " + " | ".join(VERDICT_COLUMNS) + " |", "|" + "---|" * len(VERDICT_COLUMNS)]
-    for *head, diff, p, n, speeds, agreement in rows:
+    for *head, diff, p, n, speeds, agreement, direction in rows:
         numbers = ["", ""] if diff is None else [f"{diff:+.0f}", f"{p:.2g}"]
         speeds = "" if speeds is None else " / ".join(map(_speed_text, speeds))
-        lines.append("| " + " | ".join(map(str, [*head, *numbers, n, speeds, agreement])) + " |")
+        lines.append("| " + " | ".join(map(str, [*head, *numbers, n, speeds, agreement, direction])) + " |")
     return "\n".join(lines + ["", verdict_summary(tables)]) + "\n"
 
 

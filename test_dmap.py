@@ -1606,13 +1606,15 @@ def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
     card = dmap.render_verdicts([simple, tcn], "md")
     # m/s in the difference's order, DMAP's gait beside TCN's standing
     assert (f"| Hopper | 0.3 | tab:tcn_dmap_iid | TCN > DMAP | DMAP > TCN | DMAP − TCN | {diff:+.0f} | 1.3e-09 | 2 "
-            "| 0.45 / 0.02 † | disagree |") in card
-    assert "| Ant | 0.3 | tab:tcn_dmap_iid | DMAP > TCN | untested | DMAP − TCN |  |  | 0 |  | untested |" in card
+            "| 0.45 / 0.02 † | disagree | opposite |") in card
+    assert "| Ant | 0.3 | tab:tcn_dmap_iid | DMAP > TCN | untested | DMAP − TCN |  |  | 0 |  | untested |  |" in card
+    assert "| Hopper | 0.3 | tab:simple_oracle | Oracle > Simple | Oracle > Simple |" in card and "| agree | same |" in card
     assert card.index("| Ant |") < card.index("| Hopper | 0.3 | tab:simple_oracle") < card.index("| Hopper | 0.3 | tab:tcn")
     assert card.endswith("\npaper verdicts: 1 of 2 tested agree; 1 untested\n")
     header, *rows = csv_module.reader(io.StringIO(dmap.render_verdicts([simple, tcn], "csv")))
-    assert header == list(dmap.VERDICT_COLUMNS[:-2]) + ["m/s A", "m/s B", "verdict"] and len(rows) == 3
-    assert float(rows[2][6]) == pytest.approx(diff, abs=0.01) and rows[2][-1] == "disagree" and rows[0][6:8] == ["", ""]
+    assert header == list(dmap.VERDICT_COLUMNS[:-3]) + ["m/s A", "m/s B", "verdict", "direction"] and len(rows) == 3
+    assert [r[-1] for r in rows] == ["", "same", "opposite"]   # Ant untested, Hopper simple/oracle, Hopper tcn/dmap
+    assert float(rows[2][6]) == pytest.approx(diff, abs=0.01) and rows[2][-2] == "disagree" and rows[0][6:8] == ["", ""]
     assert [float(x) for x in rows[2][9:11]] == [pytest.approx(0.45, abs=0.01), 0.02] and rows[0][9:11] == ["", ""]
     out = run_cli("reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "tcn,dmap", "--sigmas", "0.3",
                   "--seeds", "0-1", "--tables", "tab:tcn_dmap_iid", "--compare-paper", "--format", "md",
