@@ -169,8 +169,8 @@ def check_choice(name, value, allowed):
 
 # =============================================================================================
 # 2. I/O helpers
-# Owns atomic writes (umask modes), checked reads of our JSON and torch files, and quiet C output.
-# Uses section 1.
+# Owns atomic writes (umask modes), checked reads of our JSON and torch files, quiet C output and
+# the lines of a Markdown table. Uses section 1.
 # =============================================================================================
 
 @contextlib.contextmanager
@@ -189,6 +189,12 @@ def _quiet_stdout():
         for fd, copy_fd in zip((1, 2), saved):
             os.dup2(copy_fd, fd)
             os.close(copy_fd)
+
+
+def md_lines(header, rows):
+    """A Markdown table's lines: the header, its rule, a line per row (cells already text)."""
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + [
+        "| " + " | ".join(map(str, row)) + " |" for row in rows]
 
 
 def current_umask():
@@ -2116,6 +2122,14 @@ class Artifacts:
             ("" if check_choice("test set", testset, TESTSETS) == "ours" else f"_{testset}")
         return self.dir(cell) / f"eval_sigma{test_sigma}{tail}.json"
 
+    @classmethod
+    def eval_files(cls, d):
+        """cell directory d's eval files, as (path, (test σ, body count, test set)); the key is
+        None for a file whose name is not an eval file's (eval_sigma<σ>[_bodies<n>][_paper].json)."""
+        for path in sorted(Path(d).glob(cls.EVALS)):
+            m = cls.EVAL_NAME.fullmatch(path.name)
+            yield path, m and (float(m.group(1)), int(m.group(2) or TESTSET_SIZE), m.group(3) or "ours")
+
     def cell_dirs(self):
         """Every cell directory under the root, sorted."""
         return sorted(p for p in self.root.glob("*/*/sigma*/seed*") if p.is_dir())
@@ -2834,7 +2848,7 @@ def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_B
         while live.any():
             if switch is not None and t == switch[0]:
                 _switch_bodies(envs, obs, live, switch[1][:n], padded["morphology"], tracer)
-            action, extra = _act_on_all(actor, padded, obs, n, ablate)
+            action, extra = _act_on_all(actor, padded, obs, ablate)
             for i in np.flatnonzero(live):
                 live[i] = _step_body(envs[i], i, obs, action[i], extra, out, tracer)
             t += 1
@@ -2853,8 +2867,10 @@ def _switch_bodies(envs, obs, live, new_bodies, morphology, tracer):
     morphology[:len(new_bodies)] = torch.as_tensor(np.asarray(new_bodies), dtype=torch.float32)
 
 
-def _act_on_all(actor, padded, obs, n, ablate):
-    """One policy call for every body (rows past n are padding): (tanh(mean) for the n bodies, extra)."""
+def _act_on_all(actor, padded, obs, ablate):
+    """One policy call for every body (the rows past len(obs) are padding): (tanh(mean) of each
+    body, extra)."""
+    n = len(obs)
     for key in padded.keys() - {"morphology"}:
         padded[key][:n] = torch.as_tensor(np.stack([o[key] for o in obs]))
     with torch.no_grad():
@@ -2863,8 +2879,8 @@ def _act_on_all(actor, padded, obs, n, ablate):
 
 
 def _step_body(env, i, obs, action, extra, out, tracer):
-    """Body i takes its action; its return, length and final distance and speed add up in `out`.
-    Returns whether its episode goes on."""
+    """Body i takes its action: its return and length grow in `out`, its distance and speed are
+    the latest. Returns whether its episode goes on."""
     if tracer:
         tracer.acting(i, obs[i], action, extra)
     obs[i], reward, terminated, truncated, info = env.step(action)
@@ -3022,12 +3038,11 @@ def verify_integrity(root):
         except (OSError, DmapError) as e:
             problems[str(e)] = None
             continue
-        for path in sorted(d.glob(Artifacts.EVALS)):
-            match = Artifacts.EVAL_NAME.fullmatch(path.name)
+        for path, key in Artifacts.eval_files(d):
             try:
-                if match is None:
+                if key is None:
                     raise DmapError(f"{path}: not an eval file name (eval_sigma<σ>[_bodies<n>][_paper].json)")
-                test_sigma, testset = float(match.group(1)), match.group(3) or "ours"
+                test_sigma, n_bodies, testset = key
                 _, policy = load_eval(path, cell, test_sigma, testset=testset)
                 if meta is None or policy != meta["policy_sha256"]:
                     raise DmapError(f"{path} is the eval of another policy than the one in "
@@ -3035,7 +3050,7 @@ def verify_integrity(root):
             except DmapError as e:
                 problems[str(e)] = None
                 continue
-            if match.group(2) is None:
+            if n_bodies == TESTSET_SIZE:
                 passed.append((cell, test_sigma, testset, path))
     return list(problems), passed
 
@@ -3299,7 +3314,7 @@ def training_progress(d, cfg):
             f"{row['wall_s'] / 3600:.1f} h; training return {row['train_return']:.0f}, {row['train_speed']:.2f} m/s")
 
 
-CELL_COLUMNS = ("cell", "state", "profile", "env_steps", "updates", "wall_s", "cpu", "precision, conv", "evaluated")
+CELL_COLUMNS = ("cell", "state", "profile", "env_steps", "updates", "wall_s", "cpu", "precision", "conv", "evaluated")
 
 
 def cell_rows(artifacts):
@@ -3309,38 +3324,49 @@ def cell_rows(artifacts):
     user's "how far is my grid" both read; None where a value does not apply."""
     rows = []
     for d in artifacts.cell_dirs():
-        cell = Artifacts.cell_at(d)
-        source = cell.source
-        row = dict.fromkeys(CELL_COLUMNS) | {"cell": cell.label}
-        meta, problem = artifacts.meta(source), artifacts.problem(cell)
-        if meta is None:
-            curve = last_curve_row(artifacts.dir(source)) if Artifacts.files(artifacts.dir(source)).checkpoint.exists() \
-                else None
-            rows.append(row | {"state": _untrained_state(problem, artifacts.training_now(source), curve),
-                               "wall_s": None if curve is None else float(curve["wall_s"])})
+        row = dict.fromkeys(CELL_COLUMNS) | {"cell": d.relative_to(artifacts.root).as_posix()}
+        try:
+            cell = Artifacts.cell_at(d)
+        except DmapError as e:   # a stray folder is named, as verify names it
+            rows.append(row | {"state": f"broken: {e}"})
             continue
-        how, on = artifacts.how_it_ran(source), meta.get("machine")
-        rows.append(row | {
-            "state": "trained" + (f" ({ARCH[source.arch].label}'s weights)" if source != cell else ""),
-            "profile": meta.get("profile"), "env_steps": meta["env_steps"], "updates": meta["updates"],
-            "wall_s": meta["wall_s"],
-            "cpu": f"{on['cpu_model']}, {on['torch_cpu_capability']}" if on else
-            "not recorded" + ("; native bf16" if how.get("precision") == "bf16" else ""),
-            "precision, conv": ", ".join(how[k] for k in HOW_IT_RUNS if k in how),
-            "evaluated": _evaluated_on(artifacts, cell, meta["policy_sha256"])})
+        meta = artifacts.meta(cell.source)
+        rows.append(row | (_trained_row(artifacts, cell, meta) if meta else _run_so_far(artifacts, cell)))
     return rows
 
 
-def _untrained_state(problem, now, curve):
-    """cell_rows' state of a cell with no finished run: broken (why), training now or stopped
-    (how far its curve got: SAC's env steps, RMA phase 2's round), or not trained."""
-    if problem:
-        return "broken: " + problem
-    done = None if curve is None else f"{curve['env_step']:,.0f} env steps" if "env_step" in curve.dtype.names \
-        else f"RMA phase 2 round {curve['round'] + 1:.0f}"
+def _trained_row(artifacts, cell, meta):
+    """cell_rows' values of a trained cell (dmap-ne: its DMAP cell's training), from meta.json."""
+    source = cell.source
+    how, on = artifacts.how_it_ran(source), meta.get("machine")
+    cpu = (f"{on['cpu_model']}, {on['torch_cpu_capability']}" if on
+           else "not recorded" + ("; native bf16" if how.get("precision") == "bf16" else ""))
+    return {"state": "trained" + (f" ({ARCH[source.arch].label}'s weights)" if source != cell else ""),
+            "profile": meta.get("profile"), "env_steps": meta["env_steps"], "updates": meta["updates"],
+            "wall_s": meta["wall_s"], "cpu": cpu, "precision": how.get("precision"), "conv": how.get("conv"),
+            "evaluated": _evaluated_on(artifacts, cell, meta["policy_sha256"])}
+
+
+def _run_so_far(artifacts, cell):
+    """cell_rows' values of a cell with no finished run: broken (why), training now or stopped
+    (how far its curve got: SAC's env steps and updates, RMA phase 2's round), or not trained."""
+    d = artifacts.dir(cell.source)
+    if problem := artifacts.problem(cell):
+        return {"state": "broken: " + problem}
+    checkpoint, now = Artifacts.files(d).checkpoint.exists(), artifacts.training_now(cell.source)
+    curve = last_curve_row(d) if checkpoint else None
+    values = {}
+    if curve is None:
+        so_far = "its curve unreadable or not begun" if checkpoint else None
+    elif "round" in curve.dtype.names:   # RMA phase 2: rounds count from 0
+        so_far = f"RMA phase 2 round {curve['round'] + 1:.0f}"
+    else:
+        so_far = f"{curve['env_step']:,.0f} env steps in its curve"
+        values = {"env_steps": int(curve["env_step"]), "updates": int(curve["updates"]),
+                  "wall_s": float(curve["wall_s"])}
     if now:
-        return "training now" + (f": {done} in its curve" if done else "")
-    return f"stopped: {done} in its curve; its train command resumes it" if done else "not trained"
+        return values | {"state": "training now" + (f": {so_far}" if so_far else "")}
+    return values | {"state": f"stopped: {so_far}; its train command resumes it" if so_far else "not trained"}
 
 
 def render_cells(rows, fmt):
@@ -3355,25 +3381,23 @@ def render_cells(rows, fmt):
     def md(r):
         steps = "" if r["env_steps"] is None else f"{r['env_steps']:,} / {r['updates']:,}"
         wall = "" if r["wall_s"] is None else f"{r['wall_s'] / 3600:.2f} h"
-        return [r["cell"], r["state"], r["profile"] or "", steps, wall, r["cpu"] or "", r["precision, conv"] or "",
-                r["evaluated"] or ""]
-    header = ["cell", "state", "profile", "env steps / updates", "wall time", "CPU", "precision, conv", "evaluated"]
-    return "\n".join(["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-                     + ["| " + " | ".join(md(r)) + " |" for r in rows]) + "\n"
+        how = ", ".join(v for v in (r["precision"], r["conv"]) if v)
+        return [r["cell"], r["state"], r["profile"] or "", steps, wall, r["cpu"] or "", how, r["evaluated"] or ""]
+    return "\n".join(md_lines(["cell", "state", "profile", "env steps / updates", "wall time", "CPU",
+                               "precision, conv", "evaluated"], [md(r) for r in rows])) + "\n"
 
 
 def _evaluated_on(artifacts, cell, policy_sha256):
     """The test sets and test σ of cell's eval files that count (intact, of the policy it holds):
     "ours: 0.1, 0.3, 0.5, 0.7; paper (5 bodies): 0.3", or "no"."""
     found = {}
-    for path in artifacts.dir(cell).glob(Artifacts.EVALS):
-        if (m := Artifacts.EVAL_NAME.fullmatch(path.name)) is None:
-            continue
-        t, n, testset = float(m.group(1)), int(m.group(2) or TESTSET_SIZE), m.group(3) or "ours"
-        if artifacts.evaluated(cell, t, n, testset, policy_sha256) is not None:
-            found.setdefault((TESTSETS.index(testset), -n, testset), []).append(t)
-    return "; ".join(testset + ("" if n == -TESTSET_SIZE else f" ({-n} bodies)") + ": "
-                     + ", ".join(f"{t:g}" for t in sorted(ts)) for (_, n, testset), ts in sorted(found.items())) or "no"
+    for _, key in Artifacts.eval_files(artifacts.dir(cell)):
+        if key is not None and artifacts.evaluated(cell, *key, policy_sha256) is not None:
+            test_sigma, n, testset = key
+            found.setdefault((testset, n), []).append(test_sigma)
+    order = sorted(found, key=lambda k: (TESTSETS.index(k[0]), -k[1]))   # ours first, full sets first
+    return "; ".join(testset + ("" if n == TESTSET_SIZE else f" ({n} bodies)") + ": "
+                     + ", ".join(f"{t:g}" for t in sorted(found[testset, n])) for testset, n in order) or "no"
 
 
 @contextlib.contextmanager
@@ -3757,6 +3781,14 @@ def _cell(results, n_seeds, paper=None, speeds=None, paper_bodies=None):
             "vs_paper": vs_paper}
 
 
+def speed_text(speed, unit="", mark=f" {STANDING_MARK}"):
+    """A median test-body speed, "0.29", with unit, marked where it stands (below STANDING_SPEED):
+    a return or a verdict between standing cells speaks of balance, not gaits. None: MISSING."""
+    if speed is None:
+        return MISSING
+    return f"{round(speed, 2) + 0.0:.2f}{unit}" + (mark if speed < STANDING_SPEED else "")   # + 0.0: no "-0.00"
+
+
 def cell_text(c, fmt="md"):
     """A table cell in words: "1123 ± 24, 0.05 m/s † (2/3 seeds) (paper 1316 ± 24)"; md and csv
     plain, tex with its numbers in math mode. Missing: —; one episode: no SEM."""
@@ -3771,10 +3803,7 @@ def cell_text(c, fmt="md"):
         text = missing
     else:
         text = pm(c["mean"], c["sem"])
-        if c["speed"] is None:
-            text += f", speed {missing}"
-        else:   # + 0.0: no "-0.00"
-            text += f", {round(c['speed'], 2) + 0.0:.2f}{thin}m/s" + (dagger if c["speed"] < STANDING_SPEED else "")
+        text += f", speed {missing}" if c["speed"] is None else ", " + speed_text(c["speed"], f"{thin}m/s", dagger)
         if c["seeds"] != c["of"]:
             text += f" ({c['seeds']}/{c['of']} seeds)"
     if c.get("vs_paper") is not None:
@@ -3900,12 +3929,6 @@ VERDICT_COLUMNS = ("body", "σ", "table", "paper (p < 0.001)", "ours", "differen
                    "m/s", "verdict", "direction")
 
 
-def _speed_text(s):
-    """A cell's median test-body speed for the scorecard, marked where it stands: a verdict
-    between two standing cells compares balance, not gaits."""
-    return MISSING if s is None else f"{round(s, 2) + 0.0:.2f}" + (f" {STANDING_MARK}" if s < STANDING_SPEED else "")
-
-
 def verdict_rows(tables):
     """Every verdict of the two-arch tables, one row of VERDICT_COLUMNS each, by body then σ:
     the scorecard a reviewer reads first. An untested row keeps its place, its numbers None."""
@@ -3936,7 +3959,7 @@ def render_verdicts(tables, fmt):
     if fmt == "csv":
         buf = io.StringIO()
         writer = csv.writer(buf)
-        writer.writerow(VERDICT_COLUMNS[:-3] + ("m/s A", "m/s B") + VERDICT_COLUMNS[-2:])   # difference: A − B
+        writer.writerow([name for c in VERDICT_COLUMNS for name in (("m/s A", "m/s B") if c == "m/s" else (c,))])
         for *head, diff, p, n, speeds, agreement, direction in rows:   # numbers as numbers; untested: empty
             numbers = ["", ""] if diff is None else [f"{diff:.2f}", f"{p:.3g}"]
             speeds = ["" if s is None else f"{s:.3f}" for s in speeds or (None, None)]
@@ -3947,12 +3970,12 @@ def render_verdicts(tables, fmt):
              "same two archs over the test bodies, on per-body means over the seeds both have; m/s: "
              f"each cell's median test-body speed, in the difference's order ({STANDING_MARK}: it stands); "
              "direction: where the paper has a winner, whether our difference favours it (same) or the other "
-             "arch (opposite), at any p.", "",
-             "| " + " | ".join(VERDICT_COLUMNS) + " |", "|" + "---|" * len(VERDICT_COLUMNS)]
-    for *head, diff, p, n, speeds, agreement, direction in rows:
+             "arch (opposite), at any p.", ""]
+
+    def md(head, diff, p, n, speeds, agreement, direction):   # A, B of the difference "A − B"
         numbers = ["", ""] if diff is None else [f"{diff:+.0f}", f"{p:.2g}"]
-        speeds = "" if speeds is None else " / ".join(map(_speed_text, speeds))
-        lines.append("| " + " | ".join(map(str, [*head, *numbers, n, speeds, agreement, direction])) + " |")
+        return [*head, *numbers, n, "" if speeds is None else " / ".join(map(speed_text, speeds)), agreement, direction]
+    lines += md_lines(VERDICT_COLUMNS, [md(row[:6], *row[6:]) for row in rows])
     return "\n".join(lines + ["", verdict_summary(tables)]) + "\n"
 
 
@@ -3998,9 +4021,8 @@ def render_table(table, fmt):
         def md(c, bold):
             text = c if isinstance(c, str) else cell_text(c)
             return f"**{text}**" if bold else text
-        lines = [f"**{table['label']}**: {table['caption']}", "",
-                 "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        lines += ["| " + " | ".join(md(*c) for c in row) + " |" for row in rows]
+        lines = [f"**{table['label']}**: {table['caption']}", ""]
+        lines += md_lines(header, [[md(*c) for c in row] for row in rows])
         if table.get("tests"):
             lines += ["", PAIRED_TEST_LINE] + [f"- {t}" for t in table["tests"]]
         return "\n".join(lines + comparison_lines(table)) + "\n"
@@ -4562,12 +4584,13 @@ BODY_MARKERS = ("o", "s", "^", "D", "v", "P")   # fig_paper's scatter: one per b
 
 def fig_paper(ctx):
     """Ours against the paper: left, each (env, train σ, test σ, arch) that has cells, our mean
-    return against the paper's, with the diagonal and a ±10 % band; right, the verdict grid of
-    the four two-arch tables (every env and σ) coloured agree / disagree / untested."""
+    return against the paper's (colour: the arch, marker: the body), with the diagonal and a ±10 %
+    band; right, the verdict grid of the four two-arch tables (every env and σ) coloured agree /
+    disagree / untested."""
     plt = _plt()
     fig, (ax, grid) = plt.subplots(1, 2, figsize=(11, 4.6), gridspec_kw={"width_ratios": [1, 1.5]})
-    paper, artifacts, points, labelled = paper_results(), ctx["artifacts"], 0, set()
-    marker = {e: BODY_MARKERS[i % len(BODY_MARKERS)] for i, e in enumerate(ctx["envs"])}
+    paper, artifacts, points, drawn = paper_results(), ctx["artifacts"], 0, set()   # drawn: (env, arch)
+    marker = {e: BODY_MARKERS[ENV_NAMES.index(e) % len(BODY_MARKERS)] for e in ctx["envs"]}   # whatever --envs' order
     for arch in PAPER_ARCH_ORDER:   # colour: the arch; marker: the body
         for e in ctx["envs"]:
             xy = [(paper[e, sigma, t, arch][0], mean_sem(r)[0])
@@ -4575,7 +4598,7 @@ def fig_paper(ctx):
                   if (r := artifacts.results(Point(e, arch, sigma), ctx["seeds"], t, ctx["n_bodies"], ctx["profile"]))]
             if xy:
                 ax.scatter(*zip(*xy), s=14, color=ARCH[arch].color, marker=marker[e])
-                labelled.add(arch)
+                drawn.add((e, arch))
                 points += len(xy)
     if not points:
         raise MissingCells(f"ours against the paper: no evaluated cells of {', '.join(ctx['envs'])} at σ "
@@ -4589,9 +4612,10 @@ def fig_paper(ctx):
            ylabel="our mean return", title=f"Every cell with results ({points}), profile {ctx['profile']}")
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
-    handles = [Patch(color=ARCH[a].color, label=ARCH[a].label) for a in PAPER_ARCH_ORDER if a in labelled]
-    if len(ctx["envs"]) > 1:   # colour: the arch; a grey marker: the body
-        handles += [Line2D([], [], ls="", marker=marker[e], color="0.4", label=ENV[e].label) for e in ctx["envs"]]
+    handles = [Patch(color=ARCH[a].color, label=ARCH[a].label) for a in PAPER_ARCH_ORDER if a in {a for _, a in drawn}]
+    bodies = [e for e in ctx["envs"] if e in {e for e, _ in drawn}]
+    if len(bodies) > 1:   # colour: the arch; a grey marker: the body
+        handles += [Line2D([], [], ls="", marker=marker[e], color="0.4", label=ENV[e].label) for e in bodies]
     ax.legend(handles=handles + [band], fontsize=6, loc="upper left")
     marked = {(e, sigma) for _, e, sigma in paper_marks()}   # the paper's bodies: a body it lacks has no column
     columns = [(e, sigma) for e in ENV_NAMES for sigma in SIGMAS_TRAIN if (e, sigma) in marked]
@@ -5153,10 +5177,10 @@ def verify(n_bodies, jobs, artifacts):
         raise DmapError(f"verify found {failed} failure(s) (lines starting FAIL above)")
 
 
-@cli.command()
+@cli.command("cells")
 @click.option("--format", "fmt", type=click.Choice(["md", "csv"]), default="md", show_default=True)
 @ARTIFACTS_OPTION
-def cells(fmt, artifacts):
+def cells_command(fmt, artifacts):
     """Every cached cell: its profile, env steps and updates, wall time, CPU, precision and conv
     (from its meta.json), how far a stopped run got, and where it is evaluated.
 

@@ -1579,8 +1579,8 @@ def test_a_body_the_paper_lacks_is_one_record_with_no_paper_marks(tmp_path, monk
            "seeds": [0, 1], "n_bodies": 100}
     scatter, grid = dmap.fig_paper(ctx).axes
     assert len(grid.get_xticklabels()) == 4 * 3 and "Hopper" in grid.get_xticklabels()[0].get_text()
-    # the legend: a colour per arch drawn, a marker per body asked, the ±10 % band
-    assert [t.get_text() for t in scatter.get_legend().get_texts()] == ["DMAP", "TCN", "Hopper", "Hopper", "±10%"]
+    # the legend: a colour per arch drawn, a marker per body only where several are drawn, the ±10 % band
+    assert [t.get_text() for t in scatter.get_legend().get_texts()] == ["DMAP", "TCN", "±10%"]   # one body drawn
 
 
 def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
@@ -1614,6 +1614,7 @@ def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
     header, *rows = csv_module.reader(io.StringIO(dmap.render_verdicts([simple, tcn], "csv")))
     assert header == list(dmap.VERDICT_COLUMNS[:-3]) + ["m/s A", "m/s B", "verdict", "direction"] and len(rows) == 3
     assert [r[-1] for r in rows] == ["", "same", "opposite"]   # Ant untested, Hopper simple/oracle, Hopper tcn/dmap
+    assert dmap.verdict(("oracle", "rma"), None, -1.0, 0.97, 1)["direction"] is None   # the paper: no winner
     assert float(rows[2][6]) == pytest.approx(diff, abs=0.01) and rows[2][-2] == "disagree" and rows[0][6:8] == ["", ""]
     assert [float(x) for x in rows[2][9:11]] == [pytest.approx(0.45, abs=0.01), 0.02] and rows[0][9:11] == ["", ""]
     out = run_cli("reproduce", "--profile", "smoke", "--envs", "hopper", "--archs", "tcn,dmap", "--sigmas", "0.3",
@@ -1744,27 +1745,38 @@ def test_a_stopped_run_is_priced_for_what_it_has_left(tmp_path):
 def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_evaluated(tmp_path, tiny_grid):
     shutil.copytree(tiny_grid[0], tmp_path, dirs_exist_ok=True)
     artifacts = dmap.Artifacts(tmp_path)
-    stopped, running = dmap.Cell("hopper", "simple", 0.3, 5), dmap.Cell("hopper", "simple", 0.3, 6)
-    for cell in (stopped, running):   # a run's curve beside its checkpoint
+    stopped, running, unreadable, rma = (dmap.Cell("hopper", "simple", 0.3, 5), dmap.Cell("hopper", "simple", 0.3, 6),
+                                         dmap.Cell("hopper", "simple", 0.3, 7), dmap.Cell("hopper", "rma", 0.3, 0))
+    curves = {stopped: ",".join(dmap.CURVE_COLUMNS) + "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n",
+              running: ",".join(dmap.CURVE_COLUMNS) + "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n",
+              unreadable: "not a curve", rma: "round,env_step,samples,student_return,regression_loss\n2,5000,9000,300,0.1\n"}
+    for cell, curve in curves.items():   # a run's curve beside its checkpoint
         d = artifacts.dir(cell)
         d.mkdir(parents=True)
-        (d / "curve.csv").write_text(",".join(dmap.CURVE_COLUMNS) + "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n")
+        (d / "curve.csv").write_text(curve)
         (d / "checkpoint.pt").write_bytes(b"a stand-in: only its presence is read")
     broken = artifacts.dir(dmap.Cell("hopper", "oracle", 0.3, 1))
     (broken / "policy.pt").write_bytes(b"not the policy meta.json names")
+    (tmp_path / "hopper" / "simple" / "sigma0.3" / "seed0_old").mkdir()
     with artifacts.lock(running, log=lambda *_: None):
         rows = {r["cell"]: r for r in dmap.cell_rows(artifacts)}
     assert not artifacts.training_now(running)   # the lock went with its holder
     meta = json.loads((artifacts.dir(dmap.Cell("hopper", "simple", 0.3, 0)) / "meta.json").read_text())
     assert rows["hopper/simple/sigma0.3/seed0"] | {"cpu": None} == {
         "cell": "hopper/simple/sigma0.3/seed0", "state": "trained", "profile": "smoke", "env_steps": meta["env_steps"],
-        "updates": meta["updates"], "wall_s": meta["wall_s"], "cpu": None, "precision, conv": "fp32",
+        "updates": meta["updates"], "wall_s": meta["wall_s"], "cpu": None, "precision": "fp32", "conv": None,
         "evaluated": "ours (3 bodies): 0.1, 0.3, 0.5, 0.7"}
     assert rows["hopper/simple/sigma0.3/seed0"]["cpu"] == "{cpu_model}, {torch_cpu_capability}".format(**dmap.machine())
     assert rows[stopped.label]["state"] == "stopped: 400,000 env steps in its curve; its train command resumes it"
-    assert rows[running.label]["state"] == "training now: 400,000 env steps in its curve" and rows[running.label]["wall_s"] == 7200
+    assert rows[running.label]["state"] == "training now: 400,000 env steps in its curve"
+    assert (rows[running.label]["env_steps"], rows[running.label]["updates"], rows[running.label]["wall_s"]) == (
+        400000, 100000, 7200)
+    assert rows[unreadable.label]["state"] == "stopped: its curve unreadable or not begun; its train command resumes it"
+    assert rows[rma.label]["state"] == "stopped: RMA phase 2 round 3; its train command resumes it"
     assert rows["hopper/oracle/sigma0.3/seed1"]["state"].startswith("broken: ") and "policy.pt" in rows[
         "hopper/oracle/sigma0.3/seed1"]["state"]
+    assert rows["hopper/simple/sigma0.3/seed0_old"]["state"].startswith("broken: ") and "not a cell directory" in rows[
+        "hopper/simple/sigma0.3/seed0_old"]["state"]
     out = run_here("cells", "--artifacts", str(tmp_path))
     assert out.returncode == 0, out.stderr
     assert f"| hopper/simple/sigma0.3/seed0 | trained | smoke | {meta['env_steps']:,} / {meta['updates']:,} | " in out.stdout
@@ -2331,11 +2343,19 @@ def test_the_images_default_command_prints_the_scorecard_from_the_committed_arti
     dockerfile = (dmap.ROOT / "Dockerfile").read_text()
     cmd = json.loads(dockerfile.split("\nCMD ", 1)[1].replace("\\\n", ""))
     assert cmd[:3] == ["python", "dmap.py", "reproduce"] and cmd[-2:] == ["--out", "/tmp/tables"]
-    out = subprocess.run([sys.executable, str(dmap.ROOT / "dmap.py"), *cmd[2:-1], str(tmp_path)], capture_output=True,
-                         text=True, timeout=300, cwd=dmap.ROOT)
+    # on a copy of the committed artifacts: a local run in progress, or a cell trained and not yet
+    # evaluated (which reproduce would evaluate), is not the image's
+    tracked = subprocess.run(["git", "-C", str(dmap.ROOT), "ls-files", "artifacts"], capture_output=True,
+                             text=True).stdout.split()
+    for f in tracked:
+        (tmp_path / f).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(dmap.ROOT / f, tmp_path / f)
+    out = subprocess.run([sys.executable, str(dmap.ROOT / "dmap.py"), *cmd[2:-1], str(tmp_path / "tables"),
+                          "--artifacts", str(tmp_path / "artifacts")], capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
+    assert "trained but not evaluated 0" in out.stdout   # it only reads what is committed
     assert "| Ant σ=0.3 |" in out.stdout and "| Hopper σ=0.3 |" in out.stdout and "paper verdicts: " in out.stdout
-    assert (tmp_path / "verdicts.md").exists()
+    assert (tmp_path / "tables" / "verdicts.md").exists()
 
 
 def test_dockerfile_runs_the_readmes_install_line():
