@@ -4579,7 +4579,7 @@ def fig_bodies(ctx):
 VERDICT_COLORS = {"agree": "#2ca02c", "disagree": "#d62728", "untested": "#dddddd"}
 
 
-BODY_MARKERS = ("o", "s", "^", "D", "v", "P")   # fig_paper's scatter: one per body, in --envs order
+BODY_MARKERS = ("o", "s", "^", "D", "v", "P")   # fig_paper's scatter: one per body, by its place in ENV
 
 
 def fig_paper(ctx):
@@ -4612,8 +4612,9 @@ def fig_paper(ctx):
            ylabel="our mean return", title=f"Every cell with results ({points}), profile {ctx['profile']}")
     from matplotlib.lines import Line2D
     from matplotlib.patches import Patch
-    handles = [Patch(color=ARCH[a].color, label=ARCH[a].label) for a in PAPER_ARCH_ORDER if a in {a for _, a in drawn}]
-    bodies = [e for e in ctx["envs"] if e in {e for e, _ in drawn}]
+    drawn_envs, drawn_archs = ({key[i] for key in drawn} for i in (0, 1))
+    handles = [Patch(color=ARCH[a].color, label=ARCH[a].label) for a in PAPER_ARCH_ORDER if a in drawn_archs]
+    bodies = [e for e in ctx["envs"] if e in drawn_envs]
     if len(bodies) > 1:   # colour: the arch; a grey marker: the body
         handles += [Line2D([], [], ls="", marker=marker[e], color="0.4", label=ENV[e].label) for e in bodies]
     ax.legend(handles=handles + [band], fontsize=6, loc="upper left")
