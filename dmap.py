@@ -3349,11 +3349,16 @@ def _trained_row(artifacts, cell, meta):
 
 def _run_so_far(artifacts, cell):
     """cell_rows' values of a cell with no finished run: broken (why), training now or stopped
-    (how far its curve got: SAC's env steps and updates, RMA phase 2's round), or not trained."""
+    (how far its curve got: SAC's env steps and updates, RMA phase 2's round), or not trained
+    (a curve whose checkpoint.pt is gone, e.g. left by a copy that does not carry ignored files,
+    is named: its run starts over)."""
     d = artifacts.dir(cell.source)
     if problem := artifacts.problem(cell):
         return {"state": "broken: " + problem}
-    checkpoint, now = Artifacts.files(d).checkpoint.exists(), artifacts.training_now(cell.source)
+    files = Artifacts.files(d)
+    checkpoint, now = files.checkpoint.exists(), artifacts.training_now(cell.source)
+    if not checkpoint and not now and files.curve.exists():
+        return {"state": "not trained: a curve without its checkpoint.pt; its train command starts over"}
     curve = last_curve_row(d) if checkpoint else None
     values = {}
     if curve is None:

@@ -1758,6 +1758,9 @@ def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_eval
     broken = artifacts.dir(dmap.Cell("hopper", "oracle", 0.3, 1))
     (broken / "policy.pt").write_bytes(b"not the policy meta.json names")
     (tmp_path / "hopper" / "simple" / "sigma0.3" / "seed0_old").mkdir()
+    lost = dmap.Cell("hopper", "tcn", 0.3, 0)   # its checkpoint did not travel with the curve
+    artifacts.dir(lost).mkdir(parents=True)
+    (artifacts.dir(lost) / "curve.csv").write_text(curves[stopped])
     with artifacts.lock(running, log=lambda *_: None):
         rows = {r["cell"]: r for r in dmap.cell_rows(artifacts)}
     assert not artifacts.training_now(running)   # the lock went with its holder
@@ -1773,6 +1776,8 @@ def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_eval
         400000, 100000, 7200)
     assert rows[unreadable.label]["state"] == "stopped: its curve unreadable or not begun; its train command resumes it"
     assert rows[rma.label]["state"] == "stopped: RMA phase 2 round 3; its train command resumes it"
+    assert rows[lost.label]["state"] == "not trained: a curve without its checkpoint.pt; its train command starts over"
+    assert rows[lost.label]["env_steps"] is None
     assert rows["hopper/oracle/sigma0.3/seed1"]["state"].startswith("broken: ") and "policy.pt" in rows[
         "hopper/oracle/sigma0.3/seed1"]["state"]
     assert rows["hopper/simple/sigma0.3/seed0_old"]["state"].startswith("broken: ") and "not a cell directory" in rows[
