@@ -3773,6 +3773,13 @@ def versus_paper(ours, theirs):
     return float(np.mean(a - b)), float(ttest_rel(a, b).pvalue) if len(a) > 1 else float("nan")
 
 
+def median_speed(speeds, seeds=None):
+    """The median test-body speed (m/s) over {seed: per-body speeds}, of `seeds` only when given;
+    None where there are none (eval files from before speeds were kept)."""
+    kept = [v for s, v in (speeds or {}).items() if seeds is None or s in seeds]
+    return float(np.median(np.concatenate(kept))) if kept else None
+
+
 def _cell(results, n_seeds, paper=None, speeds=None, paper_bodies=None):
     """One table cell as numbers: mean ± SEM of the returns over (seed, body) episodes, the median
     test-body speed (m/s), how many of the asked seeds it holds, the paper's (mean, SEM) and, on
@@ -3780,7 +3787,7 @@ def _cell(results, n_seeds, paper=None, speeds=None, paper_bodies=None):
     returns body by body (versus_paper); the numbers are None where missing. Each format writes
     it with cell_text()."""
     mean, sem = mean_sem(results) if results else (None, None)
-    speed = float(np.median(np.concatenate(list(speeds.values())))) if results and speeds else None
+    speed = median_speed(speeds) if results else None
     vs_paper = versus_paper(results, paper_bodies) if results and paper_bodies else None
     return {"mean": mean, "sem": sem, "speed": speed, "seeds": len(results), "of": n_seeds, "paper": paper,
             "vs_paper": vs_paper}
@@ -3897,9 +3904,12 @@ def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET
                 if n:
                     tests.append(f"{ENV[e].label} σ = {sigma}: {ARCH[archs[1]].label} − {ARCH[archs[0]].label} = "
                                  f"{diff:+.0f} per body, p = {p:.2g} ({n} seed(s) paired)")
-                if (label, e, sigma) in marks:
+                if (label, e, sigma) in marks:   # the speeds of the seeds the test pairs, as its diff
+                    paired = set(res[0]) & set(res[1])
+                    speeds = [median_speed(results(e, a, sigma, sigma, "speeds"), paired) if paired else None
+                              for a in archs]
                     verdicts.append(verdict(archs, marks[label, e, sigma], diff, p, n)
-                                    | {"env": e, "sigma": sigma, "speeds": [c["speed"] for c in cells]})
+                                    | {"env": e, "sigma": sigma, "speeds": speeds})
             rows.append(row)
         table = {"label": label, "caption": caption + caption_tail, "header": header, "rows": rows, "tests": tests}
         return table | ({"verdicts": verdicts, "near_paper": near_paper(rows)} if compare_paper else {})

@@ -1622,6 +1622,14 @@ def test_the_scorecard_says_agree_disagree_and_untested(tmp_path):
                   "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path))
     assert out.returncode == 0, out.stderr
     assert (tmp_path / "t" / "verdicts.md").read_text() in out.stdout and not (tmp_path / "t" / "verdicts.csv").exists()
+    # a verdict's speeds are those of the seeds its test pairs, as its difference is: TCN seeds 2-3
+    # have no DMAP to pair with, so their gait shows in TCN's table cell only
+    for seed in (2, 3):
+        _write_eval(tmp_path, dmap.Cell("hopper", "tcn", 0.3, seed), 0.3, returns=[900.0] * 100, speeds=[5.0] * 100)
+    four = dmap.build_table("tab:tcn_dmap_iid", dmap.Artifacts(tmp_path), ["hopper"], [0.3], range(4), "smoke",
+                            compare_paper=True)
+    (v,) = four["verdicts"]
+    assert v["n"] == 2 and v["speeds"][0] == pytest.approx(0.02) and four["rows"][0][1][0]["speed"] == pytest.approx(2.51)
 
 
 def test_only_evals_of_the_policy_now_in_a_cell_and_of_the_profiles_config_count(tmp_path):
