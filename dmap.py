@@ -2945,7 +2945,10 @@ def _imap_chunks(fn, chunks, jobs):
     except BaseException:
         for p in list(pool._processes.values()):
             p.kill()
-        pool.shutdown(wait=False, cancel_futures=True)
+        # wait for the pool's manager thread to see the killed workers and close its wakeup pipe:
+        # left running, Python's exit hook can write to that pipe as it closes (a Traceback of
+        # "Bad file descriptor" after the clean stop message)
+        pool.shutdown(wait=True, cancel_futures=True)
         raise
     pool.shutdown()
 
