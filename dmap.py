@@ -3885,6 +3885,7 @@ def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET
     bodies = paper_returns() if compare_paper and testset == "paper" else {}
     caption_tail = _caption_tail(label in PAIR_TABLES, profile, envs, len(seeds), n_bodies, testset, compare_paper)
 
+    @functools.cache   # a pair table's test, its cells and its verdict read the same eval files
     def results(e, a, trained, tested, field="returns"):
         return artifacts.results(Point(e, a, trained), seeds, tested, n_bodies, profile, field, testset)
 
@@ -3909,8 +3910,7 @@ def build_table(label, artifacts, envs, sigmas, seeds, profile, n_bodies=TESTSET
                                  f"{diff:+.0f} per body, p = {p:.2g} ({n} seed(s) paired)")
                 if (label, e, sigma) in marks:   # the speeds of the seeds the test pairs, as its diff
                     paired = set(res[0]) & set(res[1])
-                    speeds = [median_speed(results(e, a, sigma, sigma, "speeds"), paired) if paired else None
-                              for a in archs]
+                    speeds = [median_speed(results(e, a, sigma, sigma, "speeds"), paired) for a in archs]
                     verdicts.append(verdict(archs, marks[label, e, sigma], diff, p, n)
                                     | {"env": e, "sigma": sigma, "speeds": speeds})
             rows.append(row)
