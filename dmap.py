@@ -375,6 +375,7 @@ ENV = {
         ), _state_names(("thigh", "leg", "foot"), ("foot_contact",)), ("thigh", "leg", "foot"), upright=True),
 }
 ENV_NAMES = tuple(ENV)
+CLEARANCE_REACH = 2.0   # m: MorphEnv.ground_clearance looks no further (every body is smaller)
 LENGTH_FLOOR = 0.01  # p = -1 on a length leaves a 1 % stub: an amputated limb, a valid body
 
 
@@ -657,7 +658,10 @@ class MorphEnv:
         return {"distance": distance, "speed": distance / (self._steps * self.scene.dt)}
 
     def set_morphology(self, p):
-        """Switch to body p mid-episode: joint states and the base pose carry over."""
+        """Switch to body p mid-episode: joint states, the base's orientation and velocities carry
+        over, and the base is shifted up or down so that the new body's lowest point is as far from
+        the ground as the old one's was: kept where it was, longer legs would start inside the floor
+        (up to 0.2 m deep on Ant σ 0.3 test bodies) and be thrown out of it at metres per second."""
         p = check_morphology(self.env_name, p)
         robot, client = self.robot, self._p
         body = robot.objects[0]
@@ -665,6 +669,7 @@ class MorphEnv:
                   if client.getJointInfo(body, j)[2] != pybullet.JOINT_FIXED]
         joints = [(j, *client.getJointState(body, j)[:2]) for j in moving]
         base = client.getBasePositionAndOrientation(body), client.getBaseVelocity(body)
+        clearance = self.ground_clearance()
         start_z = robot.initial_z - self._lift
         contacts = robot.feet_contact.copy()   # the stock reset zeroes them; the feet touch as before
         robot.xml, self._lift = perturbed_mjcf(self.env_name, p)
@@ -672,7 +677,9 @@ class MorphEnv:
         body = robot.objects[0]
         for j, q, qd in joints:
             client.resetJointState(body, j, q, qd)
-        client.resetBasePositionAndOrientation(body, *base[0])
+        client.resetBasePositionAndOrientation(body, *base[0])   # the old pose, to measure the new body in it
+        (x, y, z), orientation = base[0]
+        client.resetBasePositionAndOrientation(body, (x, y, z + clearance - self.ground_clearance()), orientation)
         client.resetBaseVelocity(body, *base[1])
         robot.initial_z = start_z + self._lift
         self.parts, self.jdict, self.ordered_joints, self.robot_body = robot.addToScene(
@@ -683,6 +690,13 @@ class MorphEnv:
         self.morphology = p
         self._masses = None   # PyBullet gives the new body the old id
         return state.astype(np.float32)
+
+    def ground_clearance(self, reach=CLEARANCE_REACH):
+        """The signed distance (m) from the body to the floor, negative inside it (PyBullet's
+        closest points, no simulation step); `reach` where the body is further than that."""
+        body = self.robot.objects[0]
+        return min((c[8] for ground in self.stadium_scene.ground_plane_mjcf
+                    for c in self._p.getClosestPoints(body, ground, reach)), default=reach)
 
     def link_masses(self):
         """Every link's mass, the base's first, read from PyBullet once per body (com_xy)."""

@@ -276,9 +276,10 @@ def test_set_morphology_switches_mid_episode(env_name):
     u = env.unwrapped
     angles = [j.get_position() for j in u.ordered_joints]
     p2 = np.full(len(dmap.ENV[env_name].names), 0.25)
-    contacts = u.robot.feet_contact.copy()
+    contacts, clearance = u.robot.feet_contact.copy(), u.ground_clearance()
     u.set_morphology(p2)
     np.testing.assert_allclose([j.get_position() for j in u.ordered_joints], angles, atol=1e-9)
+    assert u.ground_clearance() == pytest.approx(clearance, abs=1e-6)   # longer limbs: lifted, not in the floor
     np.testing.assert_array_equal(u.robot.feet_contact, contacts)   # the stock reset would zero them
     shapes, _ = _shapes(u._p, u.robot.objects[0])
     _, (expect, _) = _loaded(env_name, p2)
@@ -287,6 +288,25 @@ def test_set_morphology_switches_mid_episode(env_name):
         obs, reward, terminated, truncated, info = env.step(np.zeros(env.action_space.shape, np.float32))
         assert np.all(np.isfinite(obs)) and np.isfinite(reward) and not terminated
     np.testing.assert_array_equal(info["morphology"], p2)
+
+
+def test_a_switched_body_with_longer_legs_is_not_thrown_out_of_the_floor():
+    """Ant test body 0 -> 1 at σ 0.3: kept at the old base height, the new legs would start 0.2 m
+    inside the floor and PyBullet would throw the body at ~2.7 m/s; lifted, it stays near rest."""
+    bodies = dmap.load_testset("ant", 0.3)[0]
+    env = gym.make(dmap.ENV["ant"].gym_id, sigma=0.3)
+    env.reset(seed=0, options={"morphology": bodies[0]})
+    rng, u = np.random.default_rng(0), env.unwrapped
+    for _ in range(200):
+        env.step(rng.uniform(-1, 1, 8).astype(np.float32))
+    u.set_morphology(bodies[1])
+    xy = [dmap.com_xy(env)]
+    for _ in range(30):
+        env.step(np.zeros(8, np.float32))
+        xy.append(dmap.com_xy(env))
+    speed = np.linalg.norm(np.diff(xy, axis=0), axis=1) / u.scene.dt
+    assert speed.mean() < 0.3, speed.mean()
+    env.close()
 
 
 def test_a_switched_body_is_seen_at_once_and_weighed_anew():
