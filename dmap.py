@@ -4180,12 +4180,17 @@ def _plt():
 
 def save_figure(fig, out_dir, name):
     """PNG (200 dpi) and PDF, each written atomically; no creation date, so a rebuild from the
-    same cells gives the same bytes (and leaves git clean)."""
+    same cells gives the same bytes (and leaves git clean). A figure whose numbers come from the
+    episodes it ran (fig.numbers: a header and rows) also writes them as <name>.csv."""
     for ext in ("png", "pdf"):
         buffer = io.BytesIO()
         metadata = {"CreationDate": None} if ext == "pdf" else {"Software": None}
         fig.savefig(buffer, format=ext, bbox_inches="tight", dpi=200, metadata=metadata)
         write_atomic(Path(out_dir) / f"{name}.{ext}", buffer.getvalue())
+    if numbers := getattr(fig, "numbers", None):
+        buffer = io.StringIO()
+        csv.writer(buffer, lineterminator="\n").writerows(numbers)
+        write_atomic(Path(out_dir) / f"{name}.csv", buffer.getvalue().encode())
     _plt().close(fig)
 
 
@@ -4539,6 +4544,7 @@ def fig_limb_sweep(ctx):
     for i, leg in enumerate(legs):
         bodies[i * len(fractions):(i + 1) * len(fractions), names.index(leg)] = -fractions
     fig, axes = plt.subplots(1, len(sigmas), figsize=(4 * len(sigmas), 2.8), sharey=True, squeeze=False)
+    fig.numbers = [("train_sigma", "leg", "shortened_pct", "mean_return", "sem", "seeds")]
     for ax, sigma in zip(axes[0], sigmas):
         returns = np.array([np.concatenate([evaluate_bodies(a, "ant", bodies[chunk], [EVAL_SEED] * len(
             bodies[chunk]), max_episode_steps=ctx["episode_steps"])["returns"] for chunk in body_chunks(len(bodies))])
@@ -4546,8 +4552,10 @@ def fig_limb_sweep(ctx):
         returns = returns.reshape(len(actors[sigma]), len(legs), len(fractions))
         for i, leg in enumerate(legs):
             mean = returns[:, i].mean(0)
-            sem = returns[:, i].std(0, ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else 0 * mean
+            sem = returns[:, i].std(0, ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else np.zeros_like(mean)
             ax.errorbar(100 * fractions, mean, yerr=sem, marker="o", ms=3, capsize=2, label=leg.replace("_length", ""))
+            fig.numbers += [(sigma, leg.replace("_length", ""), round(100 * f, 6), m, e, len(returns))
+                            for f, m, e in zip(fractions, mean, sem)]
         ax.set(xlabel="leg shortened by (%)", title=f"DMAP trained at σ = {sigma}")
     axes[0][0].set_ylabel("Ant return")
     legend(axes[0][0])

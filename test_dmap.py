@@ -2196,6 +2196,12 @@ def test_the_limb_sweep_draws_a_panel_per_training_sigma_and_names_a_missing_one
     ctx = {"artifacts": dmap.Artifacts(figure_grid), "profile": "smoke", "seeds": [0], "sweep_points": 2, "episode_steps": 30}
     fig = dmap.fig_limb_sweep({**ctx, "sigmas": [0.3]})
     assert len(fig.axes) == 1 and len(fig.axes[0].lines) >= 4   # one curve per leg
+    dmap.save_figure(fig, tmp_path, "limb_sweep")
+    rows = list(csv_module.DictReader(open(tmp_path / "limb_sweep.csv")))   # the plotted numbers, 4 legs x 2 points
+    assert len(rows) == 8 and {r["leg"] for r in rows} == {"front_left_leg", "front_right_leg", "back_left_leg", "back_right_leg"}
+    plotted = [y for bars in fig.axes[0].containers for y in bars.lines[0].get_ydata()]   # each leg's errorbar line
+    np.testing.assert_allclose([float(r["mean_return"]) for r in rows], plotted)
+    assert [float(r["shortened_pct"]) for r in rows[:2]] == [0.0, 100.0] and rows[0]["seeds"] == "1"
     with pytest.raises(dmap.MissingCells, match="ant/dmap/sigma0.5/seed0"):
         dmap.fig_limb_sweep({**ctx, "sigmas": [0.3, 0.5]})
 
