@@ -4580,6 +4580,7 @@ def fig_adaptation(ctx):
     steps, n = ctx["episode_steps"], ctx["episode_steps"] // WINDOW
     bodies = load_testset(e, sigma)[0][:max(2, ctx["analysis_bodies"])]
     fig, axes = plt.subplots(1, 2, figsize=(7.5, 2.8), sharey=True)
+    fig.numbers = [("arch", "switched", "window_mid_step", "mean_speed", "sem", "episodes_running")]
     for arch, arch_actors in actors.items():
         for ax, switch in ((axes[0], False), (axes[1], True)):
             label = f"adaptation {arch}{', switched' if switch else ''}"
@@ -4591,6 +4592,8 @@ def fig_adaptation(ctx):
             t = WINDOW * (np.arange(n) + 0.5)
             ax.plot(t, mean, color=ARCH[arch].color, label=ARCH[arch].label, marker="o", ms=2)
             ax.fill_between(t, mean - sem, mean + sem, color=ARCH[arch].color, alpha=0.25, lw=0)
+            fig.numbers += [(arch, switch, float(step), m, e, int(k))
+                            for step, m, e, k in zip(t, mean, sem, np.isfinite(w).sum(0))]
     axes[0].set(title=f"{ENV[e].label}: from rest, unseen body", xlabel="step", ylabel="COM speed (m/s)")
     fig.suptitle(f"mean ± SEM over {len(actors['dmap'])} seeds × {len(bodies)} IID test bodies", fontsize=8)
     axes[1].axvline(steps // 2, color="k", lw=0.6, ls="--")

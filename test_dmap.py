@@ -2190,6 +2190,10 @@ def test_every_figure_builds_from_a_smoke_grid(figure_grid):
     for name in dmap.FIGURES:
         for ext in ("png", "pdf"):
             assert (figure_grid / "figures" / f"{name}.{ext}").stat().st_size > 1000, (name, ext)
+    rows = list(csv_module.DictReader(open(figure_grid / "figures" / "adaptation.csv")))
+    assert len(rows) == 2 * 2 * (60 // dmap.WINDOW)   # rma, dmap x from rest, switched x 30-step windows
+    assert {(r["arch"], r["switched"]) for r in rows} == {(a, s) for a in ("rma", "dmap") for s in ("False", "True")}
+    assert (figure_grid / "figures" / "limb_sweep.csv").exists()
 
 
 def test_the_limb_sweep_draws_a_panel_per_training_sigma_and_names_a_missing_one(figure_grid, tmp_path):
