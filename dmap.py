@@ -4551,11 +4551,10 @@ def fig_limb_sweep(ctx):
             for a in _counted(ctx, f"limb sweep σ {sigma}", actors[sigma], len(bodies))])
         returns = returns.reshape(len(actors[sigma]), len(legs), len(fractions))
         for i, leg in enumerate(legs):
-            mean = returns[:, i].mean(0)
+            mean, label = returns[:, i].mean(0), leg.replace("_length", "")
             sem = returns[:, i].std(0, ddof=1) / np.sqrt(len(returns)) if len(returns) > 1 else np.zeros_like(mean)
-            ax.errorbar(100 * fractions, mean, yerr=sem, marker="o", ms=3, capsize=2, label=leg.replace("_length", ""))
-            fig.numbers += [(sigma, leg.replace("_length", ""), round(100 * f, 6), m, e, len(returns))
-                            for f, m, e in zip(fractions, mean, sem)]
+            ax.errorbar(100 * fractions, mean, yerr=sem, marker="o", ms=3, capsize=2, label=label)
+            fig.numbers += [(sigma, label, round(100 * f, 6), m, e, len(returns)) for f, m, e in zip(fractions, mean, sem)]
         ax.set(xlabel="leg shortened by (%)", title=f"DMAP trained at σ = {sigma}")
     axes[0][0].set_ylabel("Ant return")
     legend(axes[0][0])
