@@ -21,6 +21,7 @@ import errno
 import functools
 import hashlib
 import io
+import itertools
 import json
 import math
 import os
@@ -1989,8 +1990,10 @@ def run_meta(cfg, code, extra):
     of each segment of the run, with its env step; a resumed run lists the later ones."""
     import platform
     first, *resumes = code
+    ran_on = [c["machine"] for c in code if c.get("machine")]   # a checkpoint may have moved between CPUs
     return {"profile": cfg.profile, "git_commit": first["git_commit"], "dmap_py_modified": first["dmap_py_modified"],
             "dmap_py_sha256": first.get("dmap_py_sha256"), **({"resumes": resumes} if resumes else {}),
+            **({"started_on": ran_on[0]} if any(m != machine() for m in ran_on) else {}),
             "host": platform.node(), "cpu": platform.processor() or platform.machine(), "machine": machine(),
             "versions": {"python": platform.python_version(), "torch": torch.__version__,
                          "numpy": np.__version__, "gymnasium": gym.__version__,
@@ -2501,8 +2504,13 @@ class Resumable:
             budget_from = before if before != cfg.env_steps else None
             log(f"{d}: resuming {resumed(self.state)}" + (f", its budget changed from {budget_from:,} to "
                                                           f"{cfg.env_steps:,} env steps" if budget_from else ""))
-        # the code that runs from here: meta.json names the commit the run started at, and resumes
-        self.state.code.append({"env_step": self.state.step, **code_version(),
+            was = (self.state.code[-1].get("machine") if self.state.code else None) or machine()
+            if was != machine():   # a checkpoint copied from another machine resumes, and says so
+                log(f"{d}: the checkpoint was written on {was['cpu_model']} ({was['torch_cpu_capability']}); "
+                    f"from here it runs on {machine()['cpu_model']} ({machine()['torch_cpu_capability']}): "
+                    "its numbers are no longer those of one uninterrupted run on either CPU")
+        # the code and CPU that run from here: meta.json names the commit the run started at, and resumes
+        self.state.code.append({"env_step": self.state.step, **code_version(), "machine": machine(),
                                 **({"env_steps_before": budget_from} if budget_from else {})})
         self._clock = time.perf_counter()
 
@@ -3355,8 +3363,11 @@ def cell_rows(artifacts):
 def _trained_row(artifacts, cell, meta):
     """cell_rows' values of a trained cell (dmap-ne: its DMAP cell's training), from meta.json."""
     source = cell.source
-    how, on = artifacts.how_it_ran(source), meta.get("machine")
-    cpu = (f"{on['cpu_model']}, {on['torch_cpu_capability']}" if on
+    how = artifacts.how_it_ran(source)
+    ran_on = [m for m in (meta.get("started_on"), *(r.get("machine") for r in meta.get("resumes", ())),
+                          meta.get("machine")) if m]
+    cpu = (" then ".join(k for k, _ in itertools.groupby(f"{m['cpu_model']}, {m['torch_cpu_capability']}"
+                                                       for m in ran_on)) if ran_on
            else "not recorded" + ("; native bf16" if how.get("precision") == "bf16" else ""))
     return {"state": "trained" + (f" ({ARCH[source.arch].label}'s weights)" if source != cell else ""),
             "profile": meta.get("profile"), "env_steps": meta["env_steps"], "updates": meta["updates"],

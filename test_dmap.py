@@ -952,10 +952,14 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     monkeypatch.setattr(dmap.SAC, "load_state_dict", spy_sac)
     started_at = dmap.code_version()   # what the killed run saw; the rerun "runs newer code"
     monkeypatch.setattr(dmap, "code_version", lambda: {"git_commit": "newer", "dmap_py_modified": True})
+    started_on = dmap.machine()   # and the checkpoint was copied to another CPU, which says so
+    elsewhere = {"cpu_model": "Another CPU", "torch_cpu_capability": "AVX2"}
+    monkeypatch.setattr(dmap, "machine", lambda: elsewhere)
     lines = []
     cfg = smoke_cfg(env_steps=2000, learning_starts=100)
     dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert f"resuming at env step {step}" in lines[0]
+    assert f"written on {started_on['cpu_model']}" in lines[1] and "runs on Another CPU (AVX2)" in lines[1]
     for key, value in ckpt["replay"]["data"].items():
         assert torch.equal(restored["replay"]["data"][key], value)
     assert restored["sac"]["critic_opt"]["state"][0]["exp_avg"].equal(ckpt["sac"]["critic_opt"]["state"][0]["exp_avg"])
@@ -965,7 +969,10 @@ def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     assert not (d / "checkpoint.pt").exists() and (d / "meta.json").exists()
     meta = json.loads((d / "meta.json").read_text())
     assert (meta["git_commit"], meta["dmap_py_modified"]) == (started_at["git_commit"], started_at["dmap_py_modified"])
-    assert meta["resumes"] == [{"env_step": step, "git_commit": "newer", "dmap_py_modified": True}]
+    assert meta["resumes"] == [{"env_step": step, "git_commit": "newer", "dmap_py_modified": True, "machine": elsewhere}]
+    assert meta["started_on"] == started_on and meta["machine"] == elsewhere
+    [row] = dmap.cell_rows(dmap.Artifacts(tmp_path))
+    assert row["cpu"] == f"{started_on['cpu_model']}, {started_on['torch_cpu_capability']} then Another CPU, AVX2"
 
 
 def _process_group(pgid):
