@@ -4445,12 +4445,15 @@ def fig_attention(ctx):
     actors = {e: _actors(ctx, e, "dmap", sigma, missing) for e in ctx["envs"]}
     _require(missing, "attention heatmaps")   # before any episode runs
     fig, axes = plt.subplots(1, len(ctx["envs"]), figsize=(3.6 * len(ctx["envs"]), 5), squeeze=False)
+    fig.numbers = [("env", "channel", "joint", "mean_K")]
     for ax, e in zip(axes[0], ctx["envs"]):
         bodies = load_testset(e, sigma)[0][:ctx["analysis_bodies"]]
         K = np.mean([tr["K"].mean(0) for a in _counted(ctx, f"attention {e}", actors[e], len(bodies))
                      for tr in trace_bodies(a, e, bodies, ctx["episode_steps"])], axis=0)
+        channels = ENV[e].state_names + tuple(f"a: {n}" for n in ENV[e].action_names)
+        fig.numbers += [(e, c, j, float(K[i, k])) for i, c in enumerate(channels) for k, j in enumerate(ENV[e].action_names)]
         im = ax.imshow(K, aspect="auto", cmap="viridis")
-        ax.set_yticks(range(K.shape[0]), ENV[e].state_names + tuple(f"a: {n}" for n in ENV[e].action_names), fontsize=6)
+        ax.set_yticks(range(K.shape[0]), channels, fontsize=6)
         ax.set_xticks(range(K.shape[1]), ENV[e].action_names, rotation=60, ha="right", fontsize=6)
         ax.set_title(f"{ENV[e].label}, σ = {sigma}: mean K\n({len(actors[e])} seeds × {len(bodies)} IID test bodies)",
                      fontsize=8)
@@ -4490,12 +4493,17 @@ def _windows_of(series, length=T):
     return np.lib.stride_tricks.sliding_window_view(series, length, axis=0).reshape(len(series) - length + 1, -1)
 
 
+def embeddable(trace):
+    """Whether an episode is long enough to embed: more than one step with a full history window."""
+    return len(trace["x"]) > T + 1
+
+
 def embedded_trajectories(traces, n_s):
     """The paper's analysis (§4, appendix on embeddings): the observations O(t) (N_S x T), the
     actions A(t) (N_A x T) and the attention K(t) of each episode, each space embedded in 3-D over
     all episodes together; -> ({space: [per-episode (steps, 3) trajectory]}, method). The steps are
     those with a full window, t >= T - 1."""
-    keep = [tr for tr in traces if len(tr["x"]) > T + 1]
+    keep = [tr for tr in traces if embeddable(tr)]
     series = {"observations O(t)": [_windows_of(tr["x"][:, :n_s]) for tr in keep],
               "actions A(t)": [_windows_of(tr["x"][:, n_s:]) for tr in keep],
               "attention K(t)": [tr["K"].reshape(len(tr["K"]), -1)[T - 1:] for tr in keep]}
@@ -4522,6 +4530,9 @@ def fig_umap(ctx):
     trajectories, method = embedded_trajectories(traces, len(ENV[e].state_names))
     q = {space: np.array([tangling(p).mean() for p in parts]) for space, parts in trajectories.items()}
     fig, axes = plt.subplots(1, 4, figsize=(13, 3))
+    kept = [i for i, tr in enumerate(traces) if embeddable(tr)]   # the test bodies of q's rows
+    fig.numbers = [("test_body", "embedding", *(space.split()[0] + "_mean_Q" for space in q))]
+    fig.numbers += [(i, method, *map(float, row)) for i, row in zip(kept, zip(*q.values()))]
     for ax, (space, parts) in zip(axes, trajectories.items()):
         for i, points in enumerate(parts[:3]):
             ax.plot(*points[:, :2].T, lw=0.8, label=f"body {i}: mean Q = {q[space][i]:.3g}")

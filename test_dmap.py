@@ -2201,6 +2201,15 @@ def test_every_figure_builds_from_a_smoke_grid(figure_grid):
     assert len(rows) == 2 * 2 * (60 // dmap.WINDOW)   # rma, dmap x from rest, switched x 30-step windows
     assert {(r["arch"], r["switched"]) for r in rows} == {(a, s) for a in ("rma", "dmap") for s in ("False", "True")}
     assert (figure_grid / "figures" / "limb_sweep.csv").exists()
+    attention = list(csv_module.DictReader(open(figure_grid / "figures" / "attention.csv")))
+    joints = dmap.ENV["hopper"].action_names
+    n_channels = len(dmap.ENV["hopper"].state_names) + len(joints)
+    assert len(attention) == n_channels * len(joints) and {r["joint"] for r in attention} == set(joints)
+    for j in joints:   # K is a softmax over each joint's channels: its mean over time sums to 1 too
+        assert sum(float(r["mean_K"]) for r in attention if r["joint"] == j) == pytest.approx(1.0, abs=1e-4)
+    tangled = csv_module.DictReader(open(figure_grid / "figures" / "umap.csv"))   # smoke hoppers may fall
+    assert tangled.fieldnames == ["test_body", "embedding", "observations_mean_Q", "actions_mean_Q", "attention_mean_Q"]
+    assert len(rows := list(tangled)) <= 3 and all(float(r["attention_mean_Q"]) >= 0 for r in rows)
 
 
 def test_the_limb_sweep_draws_a_panel_per_training_sigma_and_names_a_missing_one(figure_grid, tmp_path):
