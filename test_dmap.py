@@ -2433,5 +2433,6 @@ def test_dockerfile_runs_the_readmes_install_line():
 def test_committed_artifacts_stay_small():
     tracked = subprocess.run(["git", "-C", str(dmap.ROOT), "ls-files", "artifacts"], capture_output=True,
                              text=True).stdout.split()
-    assert sum((dmap.ROOT / f).stat().st_size for f in tracked) < 20 * 2**20
+    # the σ = 0.3 grid's bound (16.5 MB with 22 of its 36 cells; each cell ~0.2-0.35 MB, figures ~4 MB)
+    assert sum((dmap.ROOT / f).stat().st_size for f in tracked) < 40 * 2**20
     assert not [f for f in tracked if f.endswith(("checkpoint.pt", ".lock", ".tmp"))]
