@@ -2209,7 +2209,7 @@ def test_every_figure_builds_from_a_smoke_grid(figure_grid):
         assert sum(float(r["mean_K"]) for r in attention if r["joint"] == j) == pytest.approx(1.0, abs=1e-4)
     tangled = csv_module.DictReader(open(figure_grid / "figures" / "umap.csv"))   # smoke hoppers may fall
     assert tangled.fieldnames == ["test_body", "embedding", "observations_mean_Q", "actions_mean_Q", "attention_mean_Q"]
-    assert len(rows := list(tangled)) <= 3 and all(float(r["attention_mean_Q"]) >= 0 for r in rows)
+    assert len(q_rows := list(tangled)) <= 3 and all(float(r["attention_mean_Q"]) >= 0 for r in q_rows)
 
 
 def test_the_limb_sweep_draws_a_panel_per_training_sigma_and_names_a_missing_one(figure_grid, tmp_path):
@@ -2433,6 +2433,6 @@ def test_dockerfile_runs_the_readmes_install_line():
 def test_committed_artifacts_stay_small():
     tracked = subprocess.run(["git", "-C", str(dmap.ROOT), "ls-files", "artifacts"], capture_output=True,
                              text=True).stdout.split()
-    # the σ = 0.3 grid's bound (16.5 MB with 22 of its 36 cells; each cell ~0.2-0.35 MB, figures ~4 MB)
+    # the σ = 0.3 grid's bound (16.5 MB with 23 of its 36 cells; each cell ~0.2-0.35 MB, figures ~4 MB)
     assert sum((dmap.ROOT / f).stat().st_size for f in tracked) < 40 * 2**20
     assert not [f for f in tracked if f.endswith(("checkpoint.pt", ".lock", ".tmp"))]
