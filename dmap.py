@@ -4493,21 +4493,15 @@ def _windows_of(series, length=T):
     return np.lib.stride_tricks.sliding_window_view(series, length, axis=0).reshape(len(series) - length + 1, -1)
 
 
-def embeddable(trace):
-    """Whether an episode is long enough to embed: more than one step with a full history window."""
-    return len(trace["x"]) > T + 1
-
-
 def embedded_trajectories(traces, n_s):
     """The paper's analysis (§4, appendix on embeddings): the observations O(t) (N_S x T), the
     actions A(t) (N_A x T) and the attention K(t) of each episode, each space embedded in 3-D over
     all episodes together; -> ({space: [per-episode (steps, 3) trajectory]}, method). The steps are
-    those with a full window, t >= T - 1."""
-    keep = [tr for tr in traces if embeddable(tr)]
-    series = {"observations O(t)": [_windows_of(tr["x"][:, :n_s]) for tr in keep],
-              "actions A(t)": [_windows_of(tr["x"][:, n_s:]) for tr in keep],
-              "attention K(t)": [tr["K"].reshape(len(tr["K"]), -1)[T - 1:] for tr in keep]}
-    if not keep:
+    those with a full window, t >= T - 1; each episode has more than one (the caller's choice)."""
+    series = {"observations O(t)": [_windows_of(tr["x"][:, :n_s]) for tr in traces],
+              "actions A(t)": [_windows_of(tr["x"][:, n_s:]) for tr in traces],
+              "attention K(t)": [tr["K"].reshape(len(tr["K"]), -1)[T - 1:] for tr in traces]}
+    if not traces:
         return {space: [] for space in series}, "PCA"
     out = {}
     for space, parts in series.items():
@@ -4527,10 +4521,10 @@ def fig_umap(ctx):
     bodies = load_testset(e, sigma)[0][:max(3, ctx["analysis_bodies"])]
     traces = trace_bodies(actors[0], e, bodies, ctx["episode_steps"])
     ctx.get("log", lambda *_: None)(f"    umap: {len(traces)}/{len(traces)} episodes")
-    trajectories, method = embedded_trajectories(traces, len(ENV[e].state_names))
+    kept = [i for i, tr in enumerate(traces) if len(tr["x"]) > T + 1]   # more than one full window
+    trajectories, method = embedded_trajectories([traces[i] for i in kept], len(ENV[e].state_names))
     q = {space: np.array([tangling(p).mean() for p in parts]) for space, parts in trajectories.items()}
     fig, axes = plt.subplots(1, 4, figsize=(13, 3))
-    kept = [i for i, tr in enumerate(traces) if embeddable(tr)]   # the test bodies of q's rows
     fig.numbers = [("test_body", "embedding", *(space.split()[0] + "_mean_Q" for space in q))]
     fig.numbers += [(i, method, *map(float, row)) for i, row in zip(kept, zip(*q.values()))]
     for ax, (space, parts) in zip(axes, trajectories.items()):
