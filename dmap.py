@@ -4520,8 +4520,8 @@ def fig_umap(ctx):
     _require(missing, "UMAP / tangling")
     bodies = load_testset(e, sigma)[0][:max(3, ctx["analysis_bodies"])]
     traces = trace_bodies(actors[0], e, bodies, ctx["episode_steps"])
-    ctx.get("log", lambda *_: None)(f"    umap: {len(traces)}/{len(traces)} episodes")
     kept = [i for i, tr in enumerate(traces) if len(tr["x"]) > T + 1]   # more than one full window
+    ctx.get("log", lambda *_: None)(f"    umap: {len(kept)}/{len(traces)} episodes long enough to embed")
     trajectories, method = embedded_trajectories([traces[i] for i in kept], len(ENV[e].state_names))
     q = {space: np.array([tangling(p).mean() for p in parts]) for space, parts in trajectories.items()}
     fig, axes = plt.subplots(1, 4, figsize=(13, 3))
