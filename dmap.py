@@ -236,11 +236,13 @@ def read_json(path, fix):
 POLICY_FIX = "restore it from git, or retrain the cell with --force"
 
 
-def _torch_load(path, data=None, fix="delete it and rerun (a checkpoint restarts its cell from scratch)"):
+def _torch_load(path, data=None, fix="delete it and rerun (a checkpoint restarts its cell from scratch)", peek=False):
     """torch.load of our own files (or of `data`, the bytes read from `path`); a truncated or
-    foreign file is one clear error that says `fix`."""
+    foreign file is one clear error that says `fix`. peek=True maps the tensors from the file
+    instead of reading them (mmap), for a look at a checkpoint's config: never write to them."""
     try:
-        return torch.load(path if data is None else io.BytesIO(data), map_location="cpu", weights_only=True)
+        return torch.load(path if data is None else io.BytesIO(data), map_location="cpu", weights_only=True,
+                          mmap=peek and data is None)
     except Exception as e:  # noqa: BLE001  (zip, pickle and OS errors all mean the same here)
         raise DmapError(f"{path} is corrupt or truncated ({type(e).__name__}): {fix}") from None
 
@@ -2170,7 +2172,7 @@ class Artifacts:
             if not stored.exists():
                 continue
             saved = {"config": read_json(stored, "retrain the cell with --force")} if name == self.CONFIG \
-                else _torch_load(stored)
+                else _torch_load(stored, peek=True)
             old, wanted = saved["config"], cfg.as_dict()
             diff = config_diff(old, wanted)
             if diff == ["env_steps"] and name == self.CHECKPOINT and saved["run"]["step"] <= cfg.env_steps:
@@ -3163,19 +3165,30 @@ def _train_cpu_s(cell, profile, measured=None):
     return b["env_steps"] * (EST_STEP_S + b["utd"] * update_s * EST_SHARED_CORES)
 
 
-def trained_share(artifacts, cell, profile):
-    """The share (0..1) of the cell's training that a stopped run has done, which a rerun resumes:
-    the last curve row beside its checkpoint.pt against the profile's budget (SAC's env steps, RMA
-    phase 2's rounds); 0 without a checkpoint. Read from the curve, not the ~100 MB checkpoint."""
+def stopped_run(artifacts, cell, profile):
+    """The cell's checkpoint.pt as `train` under `profile` would take it: (share, None) where it
+    resumes, the share (0..1) of the training done being the last curve row against the budget
+    (SAC's env steps, RMA phase 2's rounds); (0, why) where it refuses it (another config, e.g. a
+    checkpoint of another profile: Artifacts.status); (0, None) without one."""
     d = artifacts.dir(cell)
     if not (d / Artifacts.CHECKPOINT).exists():
-        return 0.0
+        return 0.0, None
+    cfg = TrainConfig.for_cell(cell, profile)
+    try:
+        if artifacts.status(cfg) != "resume":
+            return 0.0, None
+    except DmapError as e:
+        return 0.0, str(e)
     row = last_curve_row(d)
     if row is None:
-        return 0.0
-    cfg = TrainConfig.for_cell(cell, profile)
+        return 0.0, None
     done = (row["round"] + 1) / cfg.rma_rounds if "round" in row.dtype.names else row["env_step"] / cfg.env_steps
-    return float(np.clip(done, 0.0, 1.0))
+    return float(np.clip(done, 0.0, 1.0)), None
+
+
+def trained_share(artifacts, cell, profile):
+    """The share (0..1) of the cell's training that a rerun of `train` resumes (stopped_run)."""
+    return stopped_run(artifacts, cell, profile)[0]
 
 
 def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False, measured=None,
@@ -4143,9 +4156,12 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
         + (f"; {len(priced)} (env, arch) priced from the wall times of trained cells" if priced else "") + ")"
         + (f", broken {counts['broken']} (listed at the end)" if broken else ""))
     for c in dict.fromkeys(t for m in missing for t in m.trains):   # stopped runs: priced for what is left
-        if not trained(c) and share(c) > 0:
-            log(f"  {c.label} resumes from its checkpoint: "
+        done, refused = (0.0, None) if trained(c) else stopped_run(artifacts, c, profile)
+        if done > 0:
+            log(f"  {c.label} resumes from its checkpoint; its curve: "
                 f"{training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}")
+        elif refused:
+            log(f"  {c.label} is priced from scratch: {refused}")
     todo = [c for c in cells if before[c] == "trained" or (train_missing and before[c] == "missing")]
     if todo and not train_missing and not os.access(root, os.W_OK):   # a read-only copy: tables only
         log(f"{root} is read-only: {len(todo)} trained cells are not evaluated (shown as {MISSING})")

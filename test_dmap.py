@@ -1759,23 +1759,37 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
 
 
 def test_a_stopped_run_is_priced_for_what_it_has_left(tmp_path):
-    """A checkpoint beside a curve at 400 k of the 1 M medium steps: 60 % of the cell is left."""
+    """A checkpoint beside a curve at 400 k of the 1 M medium steps: 60 % of the cell is left; under
+    another profile, whose `train` refuses that checkpoint, all of it, and reproduce says why."""
     cell = dmap.Cell("hopper", "simple", 0.3, 0)
     artifacts, d = dmap.Artifacts(tmp_path), dmap.Artifacts(tmp_path).dir(cell)
     d.mkdir(parents=True)
     rows = [[step, step / 100, step // 4, step // 1000, 500.0, 0.3, 0.1, 1.0, -5.0] for step in (200_000, 400_000)]
     (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows]))
     assert dmap.trained_share(artifacts, cell, "medium") == 0.0          # no checkpoint: nothing resumes
-    (d / "checkpoint.pt").write_bytes(b"a stand-in: only its presence is read")
+    (d / "checkpoint.pt").write_bytes(b"a stand-in that is no checkpoint")
+    assert dmap.stopped_run(artifacts, cell, "medium")[0] == 0.0          # train would refuse it too
+    assert "corrupt or truncated" in dmap.stopped_run(artifacts, cell, "medium")[1]
+    # what status() reads of a checkpoint: its config and its step
+    torch.save({"config": dmap.TrainConfig.for_cell(cell, "medium").as_dict(), "run": {"step": 400_000}},
+               d / "checkpoint.pt")
     share = functools.partial(dmap.trained_share, artifacts, profile="medium")
     assert share(cell) == pytest.approx(0.4)
     full = dmap.estimate_cpu_s([cell], "medium")
     eval_s = full - dmap._train_cpu_s(cell, "medium")
     assert dmap.estimate_cpu_s([cell], "medium", share=share) == pytest.approx(eval_s + 0.6 * (full - eval_s))
-    out = run_cli("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.3", "--seeds", "0",
-                  "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path))
+    args = ("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.3", "--seeds", "0",
+            "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path))
+    out = run_cli(*args)
     assert out.returncode == 0, out.stderr
-    assert "hopper/simple/sigma0.3/seed0 resumes from its checkpoint: 400,000 of 1,000,000 env steps" in out.stdout
+    assert "hopper/simple/sigma0.3/seed0 resumes from its checkpoint; its curve: 400,000 of 1,000,000 env steps" \
+        in out.stdout
+    share, why = dmap.stopped_run(artifacts, cell, "paper")   # medium's UTD 0.25 is not paper's 0.1
+    assert share == 0.0 and "another config" in why and "utd" in why
+    out = run_cli(*args, "--profile", "paper")
+    assert out.returncode == 0, out.stderr
+    assert "resumes from its checkpoint" not in out.stdout
+    assert "hopper/simple/sigma0.3/seed0 is priced from scratch: " in out.stdout and "another config" in out.stdout
 
 
 def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_evaluated(tmp_path, tiny_grid):
