@@ -2107,7 +2107,7 @@ def load_eval(path, cell, test_sigma, field="returns", testset="ours"):
 
 
 # --- Artifacts: the layout of cached cells and the rules of "done" ----------------------------
-CellFiles = collections.namedtuple("CellFiles", "meta policy config curve checkpoint")
+CellFiles = collections.namedtuple("CellFiles", "meta policy config curve checkpoint warmstart")
 
 
 class Artifacts:
@@ -2118,7 +2118,10 @@ class Artifacts:
     # A cell's files: this is the only place that spells their names. meta.json is written last (it
     # marks the cell done) and removed first.
     META, POLICY, CONFIG, CURVE, CHECKPOINT = "meta.json", "policy.pt", "config.json", "curve.csv", "checkpoint.pt"
-    FILES = (META, POLICY, CONFIG, CURVE, CHECKPOINT)   # CellFiles' order
+    # a stopped SAC run without its replay buffer (a few MB, not ~300): small enough to commit, so
+    # that the run goes on on another machine (Resumable: a warm start, the buffer refilled)
+    WARMSTART = "warmstart.pt"
+    FILES = (META, POLICY, CONFIG, CURVE, CHECKPOINT, WARMSTART)   # CellFiles' order
     EVALS = "eval_sigma*.json"   # and each eval file's name, eval_path's:
     EVAL_NAME = re.compile(rf"eval_sigma([0-9.]+)(?:_bodies(\d+))?(?:_({'|'.join(TESTSETS)}))?\.json")
 
@@ -2164,19 +2167,21 @@ class Artifacts:
             raise DmapError(f"{d} is not a cell directory (<env>/<arch>/sigma<σ>/seed<k>)") from None
 
     def status(self, cfg):
-        """'done', 'resume' or 'new' for training cfg's cell; a stored config that differs is refused,
+        """'done', 'resume', 'warm' or 'new' for training cfg's cell: 'resume' from checkpoint.pt,
+        else 'warm' from warmstart.pt (no replay buffer). A stored config that differs is refused,
         but for a run in progress given a new budget (env steps only end the loop: stopping at the
         old one and going on is the run the new budget makes, so nothing is trained twice)."""
         d = self.dir(cfg.cell)
-        for name, stored in ((self.CONFIG, d / self.CONFIG), (self.CHECKPOINT, d / self.CHECKPOINT)):
+        run = self.CHECKPOINT if (d / self.CHECKPOINT).exists() else self.WARMSTART
+        for name, stored in ((self.CONFIG, d / self.CONFIG), (run, d / run)):
             if not stored.exists():
                 continue
             saved = {"config": read_json(stored, "retrain the cell with --force")} if name == self.CONFIG \
                 else _torch_load(stored, peek=True)
             old, wanted = saved["config"], cfg.as_dict()
             diff = config_diff(old, wanted)
-            if diff == ["env_steps"] and name == self.CHECKPOINT and saved["run"]["step"] <= cfg.env_steps:
-                return "resume"
+            if diff == ["env_steps"] and name == run and saved["run"]["step"] <= cfg.env_steps:
+                return "resume" if run == self.CHECKPOINT else "warm"
             if diff:
                 shown = ", ".join(f"{k}: stored {old.get(k)!r} != asked {wanted.get(k)!r}" for k in diff)
                 why = " (a finished run cannot take a new budget: its replay is gone)" if diff == ["env_steps"] else ""
@@ -2184,7 +2189,7 @@ class Artifacts:
             if name == self.CONFIG and (d / self.META).exists():
                 self.intact(cfg.cell)
                 return "done"
-        return "resume" if (d / self.CHECKPOINT).exists() else "new"
+        return "resume" if run == self.CHECKPOINT else "warm" if (d / run).exists() else "new"
 
     def how_it_ran(self, cell):
         """The HOW_IT_RUNS values of the run the cell holds (its config.json, else its checkpoint's
@@ -2194,23 +2199,23 @@ class Artifacts:
         with contextlib.suppress(DmapError, OSError, KeyError, TypeError):
             if (d / self.CONFIG).exists():
                 stored = read_json(d / self.CONFIG, "")
-            elif (d / self.CHECKPOINT).exists():
-                stored = _torch_load(d / self.CHECKPOINT)["config"]
+            elif saved := [d / n for n in (self.CHECKPOINT, self.WARMSTART) if (d / n).exists()]:
+                stored = _torch_load(saved[0], peek=True)["config"]
             else:
                 return {}
             return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if applies(k, cell.arch)}
         return {}
 
     def retrain(self, cfg):
-        """--force: 'resume' an unfinished run of exactly cfg (a forced run that was stopped:
-        the same command resumes it); else remove the cell's weights, curve, checkpoint and eval
+        """--force: 'resume' (or 'warm') an unfinished run of exactly cfg (a forced run that was
+        stopped: the same command resumes it); else remove the cell's weights, curve, checkpoint and eval
         files (meta.json first: it marks the cell done) and start 'new'."""
         d = self.dir(cfg.cell)
-        checkpoint = d / self.CHECKPOINT
-        if checkpoint.exists() and not (d / self.META).exists():
-            with contextlib.suppress(DmapError):   # a corrupt checkpoint is discarded below
-                if not config_diff(_torch_load(checkpoint)["config"], cfg.as_dict()):
-                    return "resume"
+        for name, status in ((self.CHECKPOINT, "resume"), (self.WARMSTART, "warm")):
+            if (d / name).exists() and not (d / self.META).exists():
+                with contextlib.suppress(DmapError):   # a corrupt checkpoint is discarded below
+                    if not config_diff(_torch_load(d / name, peek=True)["config"], cfg.as_dict()):
+                        return status
         for name in self.FILES:
             (d / name).unlink(missing_ok=True)
         for path in d.glob(self.EVALS):
@@ -2463,6 +2468,7 @@ class RunState:
     code: list = dataclasses.field(default_factory=list)      # code_version() at each (re)start
     # SAC
     credit: float = 0.0      # updates owed (utd x env steps), paid in whole updates
+    refill_until: int = 0    # after a warm start: no updates (none owed) until this env step
     episodes: int = 0
     recent: list = dataclasses.field(default_factory=list)    # (return, speed) of the last 10 episodes
     losses: dict = dataclasses.field(default_factory=lambda: dict(SUMS_ZERO))   # since the last curve row
@@ -2491,21 +2497,32 @@ class Resumable:
     run.state is a RunState, new or resumed from the cell's checkpoint.pt along with the learner's
     `parts` (name -> object with state_dict / load_state_dict). SIGINT/SIGTERM are held until the
     loop's next run.stop_point(), which checkpoints and raises Interrupted; run.finish() writes
-    the cell and drops the checkpoint."""
+    the cell and drops the checkpoint.
 
-    def __init__(self, d, cfg, status, parts, log, resumed=lambda s: f"at env step {s.step} ({s.updates} updates)"):
-        self.d, self.cfg, self.parts = d, cfg, parts
-        self.path, self.state = Artifacts.files(d).checkpoint, RunState()
+    `warm`: the parts that warmstart.pt holds too, written beside every checkpoint.pt (SAC: all but
+    the replay buffer). Where only it is left (a checkpoint does not travel to another machine; this
+    small file can be committed) the run goes on from it with the other parts new (status 'warm'):
+    run.warm_started is then True and state.code says so, for meta.json."""
+
+    def __init__(self, d, cfg, status, parts, log, resumed=lambda s: f"at env step {s.step} ({s.updates} updates)",
+                 warm=()):
+        self.d, self.cfg, self.parts, self.warm = d, cfg, parts, warm
+        files = Artifacts.files(d)
+        self.path, self.warm_path, self.state = files.checkpoint, files.warmstart, RunState()
+        self.warm_started = status == "warm"
         budget_from = None
-        if status == "resume":
-            saved = _torch_load(self.path)
+        if status in ("resume", "warm"):
+            saved = _torch_load(self.path if status == "resume" else self.warm_path)
             for name, part in parts.items():
-                part.load_state_dict(saved[name])
+                if name in saved:
+                    part.load_state_dict(saved[name])
             self.state = RunState.from_dict(saved["run"])
             before = saved["config"].get("env_steps")
             budget_from = before if before != cfg.env_steps else None
             log(f"{d}: resuming {resumed(self.state)}" + (f", its budget changed from {budget_from:,} to "
-                                                          f"{cfg.env_steps:,} env steps" if budget_from else ""))
+                                                          f"{cfg.env_steps:,} env steps" if budget_from else "")
+                + (f"; from {Artifacts.WARMSTART}, without {', '.join(sorted(set(parts) - set(warm)))}: a warm start, "
+                   "not the numbers of one uninterrupted run" if self.warm_started else ""))
             was = (self.state.code[-1].get("machine") if self.state.code else None) or machine()
             if was != machine():   # a checkpoint copied from another machine resumes, and says so
                 log(f"{d}: the checkpoint was written on {was['cpu_model']} ({was['torch_cpu_capability']}); "
@@ -2513,7 +2530,8 @@ class Resumable:
                     "its numbers are no longer those of one uninterrupted run on either CPU")
         # the code and CPU that run from here: meta.json names the commit the run started at, and resumes
         self.state.code.append({"env_step": self.state.step, **code_version(), "machine": machine(),
-                                **({"env_steps_before": budget_from} if budget_from else {})})
+                                **({"env_steps_before": budget_from} if budget_from else {}),
+                                **({"warm_start": True} if self.warm_started else {})})
         self._clock = time.perf_counter()
 
     def __enter__(self):
@@ -2531,12 +2549,16 @@ class Resumable:
         self._clock = now
 
     def checkpoint(self, **states):
-        """Write checkpoint.pt (and curve.csv) atomically; `states` replace parts' current ones."""
+        """Write checkpoint.pt (and curve.csv, warmstart.pt) atomically; `states` replace parts'
+        current ones."""
         self.tick()
         states = {name: part.state_dict() for name, part in self.parts.items()} | states
         if self.state.curve:
             write_atomic(Artifacts.files(self.d).curve, curve_csv(self.state.curve))
-        save_torch_atomic(self.path, {"config": self.cfg.as_dict(), "run": dataclasses.asdict(self.state), **states})
+        head = {"config": self.cfg.as_dict(), "run": dataclasses.asdict(self.state)}
+        save_torch_atomic(self.path, head | states)
+        if self.warm:
+            save_torch_atomic(self.warm_path, head | {name: states[name] for name in self.warm})
 
     def stop_point(self, where, **states):
         """If a signal came: checkpoint, then raise Interrupted (the CLI exits 128 + signum)."""
@@ -2552,6 +2574,7 @@ class Resumable:
         self.tick()
         finish_cell(self.d, self.cfg, actor, self.state, device, threads, **extra)
         self.path.unlink(missing_ok=True)
+        self.warm_path.unlink(missing_ok=True)
         if self.stop["signal"] is not None:
             raise Interrupted(f"{self.cfg.cell.label}: stopped by signal {self.stop['signal']} during the final "
                               "save; the cell is complete (nothing to resume)", self.stop["signal"])
@@ -2662,8 +2685,12 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     replay = Replay(cfg.env, cfg.num_envs, cfg.buffer_size, cfg.prioritized, device, cfg.per_weights)
     history = "history" in sac.actor.inputs + sac.critic.inputs
     n_a, n_envs = ENV[cfg.env].dims[1], cfg.num_envs
-    with Resumable(d, cfg, status, {"sac": sac, "replay": replay, "rng": RNG(rng)}, log) as run:
+    with Resumable(d, cfg, status, {"sac": sac, "replay": replay, "rng": RNG(rng)}, log, warm=("sac", "rng")) as run:
         s = run.state
+        if run.warm_started:   # an empty buffer: the policy acts, and updates wait for learning_starts steps
+            s.refill_until = s.step + cfg.learning_starts
+            log(f"{d}: the replay buffer refills with the policy's own {cfg.learning_starts:,} env steps before "
+                f"the updates go on (at env step {s.refill_until:,}; those steps owe none)")
         log(_replay_line(replay, cfg, device, threads))
         with _progress(progress, cfg.env_steps, cfg.cell.label) as bar, contextlib.closing(Rollout(
                 cfg.env, cfg.sigma, n_envs, _env_seed(cfg.seed, s.step), time_limit=cfg.time_limit)) as rollout:
@@ -2672,7 +2699,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                 learning = s.step >= cfg.learning_starts
                 action = act(sac.actor, rollout, device) if learning else \
                     rng.uniform(-1, 1, (n_envs, n_a)).astype(np.float32)
-                n = s.pay(cfg.utd * n_envs if learning else 0.0)
+                n = s.pay(cfg.utd * n_envs if learning and s.step >= s.refill_until else 0.0)
                 # the env workers step while the n updates run here; the transitions go to replay
                 finished = rollout.step(action, replay, work=lambda: sac_updates(sac, replay, n, cfg.batch_size,
                                                                                  history, s))
@@ -3166,16 +3193,16 @@ def _train_cpu_s(cell, profile, measured=None):
 
 
 def stopped_run(artifacts, cell, profile):
-    """The cell's checkpoint.pt as `train` under `profile` would take it: (share, None) where it
-    resumes, the share (0..1) of the training done being the last curve row against the budget
-    (SAC's env steps, RMA phase 2's rounds); (0, why) where it refuses it (another config, e.g. a
-    checkpoint of another profile: Artifacts.status); (0, None) without one."""
-    d = artifacts.dir(cell)
-    if not (d / Artifacts.CHECKPOINT).exists():
+    """The cell's checkpoint.pt (or warmstart.pt) as `train` under `profile` would take it:
+    (share, None) where it resumes, the share (0..1) of the training done being the last curve row
+    against the budget (SAC's env steps, RMA phase 2's rounds); (0, why) where it refuses it
+    (another config, e.g. a checkpoint of another profile: Artifacts.status); (0, None) without one."""
+    d, files = artifacts.dir(cell), Artifacts.files(artifacts.dir(cell))
+    if not (files.checkpoint.exists() or files.warmstart.exists()):
         return 0.0, None
     cfg = TrainConfig.for_cell(cell, profile)
     try:
-        if artifacts.status(cfg) != "resume":
+        if artifacts.status(cfg) not in ("resume", "warm"):
             return 0.0, None
     except DmapError as e:
         return 0.0, str(e)
@@ -3390,14 +3417,16 @@ def _trained_row(artifacts, cell, meta):
 
 def _run_so_far(artifacts, cell):
     """cell_rows' values of a cell with no finished run: broken (why), training now or stopped
-    (how far its curve got: SAC's env steps and updates, RMA phase 2's round), or not trained
-    (a curve whose checkpoint.pt is gone, e.g. left by a copy that does not carry ignored files,
-    is named: its run starts over)."""
+    (how far its curve got: SAC's env steps and updates, RMA phase 2's round; a run with only its
+    warmstart.pt, e.g. a clone of the repository, says it goes on from that), or not trained (a
+    curve whose checkpoint.pt is gone, e.g. left by a copy that does not carry ignored files, is
+    named: its run starts over)."""
     d = artifacts.dir(cell.source)
     if problem := artifacts.problem(cell):
         return {"state": "broken: " + problem}
     files = Artifacts.files(d)
-    checkpoint, now = files.checkpoint.exists(), artifacts.training_now(cell.source)
+    warm_only = files.warmstart.exists() and not files.checkpoint.exists()
+    checkpoint, now = files.checkpoint.exists() or warm_only, artifacts.training_now(cell.source)
     if not checkpoint and not now and files.curve.exists():
         return {"state": "not trained: a curve without its checkpoint.pt; its train command starts over"}
     curve = last_curve_row(d) if checkpoint else None
@@ -3412,7 +3441,9 @@ def _run_so_far(artifacts, cell):
                   "wall_s": float(curve["wall_s"])}
     if now:
         return values | {"state": "training now" + (f": {so_far}" if so_far else "")}
-    return values | {"state": f"stopped: {so_far}; its train command resumes it" if so_far else "not trained"}
+    how = (f"goes on from its {Artifacts.WARMSTART} (a warm start: the replay buffer refilled)" if warm_only
+           else "resumes it")
+    return values | {"state": f"stopped: {so_far}; its train command {how}" if so_far else "not trained"}
 
 
 def render_cells(rows, fmt):

@@ -1138,6 +1138,48 @@ def test_a_stopped_run_given_a_larger_budget_goes_on_from_its_checkpoint(tmp_pat
     assert json.loads((d / "config.json").read_text())["env_steps"] == 800
 
 
+def test_a_run_goes_on_from_its_warmstart_where_its_checkpoint_is_gone(tmp_path, monkeypatch):
+    """A clone on another machine holds warmstart.pt (small enough to commit) but not checkpoint.pt:
+    the run goes on from its weights, optimisers, RNG and counters; the empty replay buffer refills
+    with the policy's own learning_starts steps before the updates go on, and those steps owe none.
+    Two such runs give the same numbers, and meta.json says the run was warm-started."""
+    class Stopped(Exception):
+        pass
+
+    def stop_before_the_save(self, *args, **kw):   # a run stopped at its end, its last checkpoint kept
+        raise Stopped
+    real_finish = dmap.Resumable.finish
+    monkeypatch.setattr(dmap.Resumable, "finish", stop_before_the_save)
+    with pytest.raises(Stopped):
+        dmap.train(smoke_cfg(env_steps=400), tmp_path / "a", progress=False, log=lambda *_: None)
+    monkeypatch.setattr(dmap.Resumable, "finish", real_finish)
+    d = dmap.Artifacts(tmp_path / "a").dir(smoke_cfg().cell)
+    full, warm = (torch.load(d / name, weights_only=True) for name in ("checkpoint.pt", "warmstart.pt"))
+    assert sorted(warm) == ["config", "rng", "run", "sac"] and "replay" in full
+    assert all(warm["run"][k] == full["run"][k] for k in ("step", "updates", "credit", "episodes", "code"))
+    (d / "checkpoint.pt").unlink()   # what a clone of the repository has
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    [row] = dmap.cell_rows(dmap.Artifacts(tmp_path / "a"))
+    assert row["state"] == "stopped: 400 env steps in its curve; its train command goes on from its warmstart.pt " \
+                           "(a warm start: the replay buffer refilled)"
+    assert dmap.trained_share(dmap.Artifacts(tmp_path / "a"), smoke_cfg().cell, "smoke") == pytest.approx(400 / 600)
+    cfg, runs = smoke_cfg(env_steps=1000), {}   # learning_starts 300: the updates wait until step 700
+    for name in ("a", "b"):
+        lines = []
+        runs[name] = _weights_and_curve(dmap.train(cfg, tmp_path / name, progress=False, log=lines.append))
+    assert "resuming at env step 400" in lines[0] and "from warmstart.pt, without replay: a warm start" in lines[0]
+    assert "refills with the policy's own 300 env steps before the updates go on (at env step 700" in lines[1]
+    assert runs["a"][1] == runs["b"][1] and all(torch.equal(runs["a"][0][k], runs["b"][0][k]) for k in runs["a"][0])
+    header, *rows = runs["a"][1]
+    updates = {int(r[0]): int(r[header.index("updates")]) for r in rows}
+    before = full["run"]["updates"]
+    assert list(updates) == list(range(100, 1001, 100))   # nothing lost, nothing twice
+    assert [updates[s] for s in (500, 600, 700)] == [before] * 3 and updates[1000] == before + 75
+    meta = json.loads((d / "meta.json").read_text())
+    assert meta["updates"] == before + 75 and meta["resumes"][0]["warm_start"] is True
+    assert meta["resumes"][0]["env_step"] == 400 and not (d / "warmstart.pt").exists()
+
+
 def test_force_clears_a_finished_cell_and_resumes_its_own_stopped_run(tmp_path):
     cfg, artifacts = smoke_cfg(), dmap.Artifacts(tmp_path)
     d = artifacts.dir(cfg.cell)
@@ -1148,6 +1190,8 @@ def test_force_clears_a_finished_cell_and_resumes_its_own_stopped_run(tmp_path):
     torch.save({"config": cfg.as_dict()}, d / "checkpoint.pt")    # a forced run, stopped: the same command resumes
     assert artifacts.retrain(cfg) == "resume" and (d / "checkpoint.pt").exists()
     assert artifacts.retrain(smoke_cfg(utd=0.5)) == "new" and not (d / "checkpoint.pt").exists()   # another config
+    torch.save({"config": cfg.as_dict()}, d / "warmstart.pt")    # only its warm start came back: the same
+    assert artifacts.retrain(cfg) == "warm" and (d / "warmstart.pt").exists()
 
 
 def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
@@ -2450,3 +2494,6 @@ def test_committed_artifacts_stay_small():
     # the σ = 0.3 grid's bound (16.5 MB with 23 of its 36 cells; each cell ~0.2-0.35 MB, figures ~4 MB)
     assert sum((dmap.ROOT / f).stat().st_size for f in tracked) < 40 * 2**20
     assert not [f for f in tracked if f.endswith(("checkpoint.pt", ".lock", ".tmp"))]
+    # a run in progress may travel as its warm start (no replay buffer): small, and only where no cell is done
+    for f in (f for f in tracked if f.endswith("warmstart.pt")):
+        assert (dmap.ROOT / f).stat().st_size < 8 * 2**20 and not (dmap.ROOT / f).with_name("meta.json").exists()
