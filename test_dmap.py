@@ -1113,19 +1113,23 @@ def test_a_body_s_own_budget_is_part_of_its_cells_config(tmp_path, monkeypatch):
         dmap.train(smoke_cfg(), tmp_path, progress=False, log=lambda *_: None)
 
 
-def test_a_stopped_run_given_a_larger_budget_goes_on_from_its_checkpoint(tmp_path, monkeypatch):
+def _stopped_at_400_steps(root):
+    """A smoke run stopped at its end (400 env steps), before its cell was saved: its last
+    checkpoint.pt and warmstart.pt kept, as a signal there would leave them. Its cell directory."""
     class Stopped(Exception):
         pass
 
-    def stop_before_the_save(self, *args, **kw):   # a run stopped at its end, its last checkpoint kept
+    def stop_before_the_save(self, *args, **kw):
         raise Stopped
-    real_finish = dmap.Resumable.finish
-    monkeypatch.setattr(dmap.Resumable, "finish", stop_before_the_save)
-    with pytest.raises(Stopped):
-        dmap.train(smoke_cfg(env_steps=400), tmp_path, progress=False, log=lambda *_: None)
-    d = dmap.Artifacts(tmp_path).dir(smoke_cfg().cell)
+    with pytest.MonkeyPatch.context() as patch, pytest.raises(Stopped):
+        patch.setattr(dmap.Resumable, "finish", stop_before_the_save)
+        dmap.train(smoke_cfg(env_steps=400), root, progress=False, log=lambda *_: None)
+    return dmap.Artifacts(root).dir(smoke_cfg().cell)
+
+
+def test_a_stopped_run_given_a_larger_budget_goes_on_from_its_checkpoint(tmp_path):
+    d = _stopped_at_400_steps(tmp_path)
     assert torch.load(d / "checkpoint.pt", weights_only=True)["run"]["step"] == 400
-    monkeypatch.setattr(dmap.Resumable, "finish", real_finish)
     with pytest.raises(dmap.DmapError, match=r"env_steps: stored 400 != asked 200"):   # past the new budget
         dmap.train(smoke_cfg(env_steps=200, learning_starts=100), tmp_path, progress=False, log=lambda *_: None)
     lines = []
@@ -1138,22 +1142,12 @@ def test_a_stopped_run_given_a_larger_budget_goes_on_from_its_checkpoint(tmp_pat
     assert json.loads((d / "config.json").read_text())["env_steps"] == 800
 
 
-def test_a_run_goes_on_from_its_warmstart_where_its_checkpoint_is_gone(tmp_path, monkeypatch):
+def test_a_run_goes_on_from_its_warmstart_where_its_checkpoint_is_gone(tmp_path):
     """A clone on another machine holds warmstart.pt (small enough to commit) but not checkpoint.pt:
     the run goes on from its weights, optimisers, RNG and counters; the empty replay buffer refills
     with the policy's own learning_starts steps before the updates go on, and those steps owe none.
     Two such runs give the same numbers, and meta.json says the run was warm-started."""
-    class Stopped(Exception):
-        pass
-
-    def stop_before_the_save(self, *args, **kw):   # a run stopped at its end, its last checkpoint kept
-        raise Stopped
-    real_finish = dmap.Resumable.finish
-    monkeypatch.setattr(dmap.Resumable, "finish", stop_before_the_save)
-    with pytest.raises(Stopped):
-        dmap.train(smoke_cfg(env_steps=400), tmp_path / "a", progress=False, log=lambda *_: None)
-    monkeypatch.setattr(dmap.Resumable, "finish", real_finish)
-    d = dmap.Artifacts(tmp_path / "a").dir(smoke_cfg().cell)
+    d = _stopped_at_400_steps(tmp_path / "a")
     full, warm = (torch.load(d / name, weights_only=True) for name in ("checkpoint.pt", "warmstart.pt"))
     assert sorted(warm) == ["config", "rng", "run", "sac"] and "replay" in full
     assert all(warm["run"][k] == full["run"][k] for k in ("step", "updates", "credit", "episodes", "code"))
