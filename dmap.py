@@ -4189,8 +4189,9 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     for c in dict.fromkeys(t for m in missing for t in m.trains):   # stopped runs: priced for what is left
         done, refused = (0.0, None) if trained(c) else stopped_run(artifacts, c, profile)
         if done > 0:
-            log(f"  {c.label} resumes from its checkpoint; its curve: "
-                f"{training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}")
+            how = "resumes from its checkpoint" if Artifacts.files(artifacts.dir(c)).checkpoint.exists() else \
+                f"goes on from its {Artifacts.WARMSTART} (a warm start: the replay buffer refilled)"
+            log(f"  {c.label} {how}; its curve: {training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}")
         elif refused:
             log(f"  {c.label} is priced from scratch: {refused}")
     todo = [c for c in cells if before[c] == "trained" or (train_missing and before[c] == "missing")]

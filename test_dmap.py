@@ -1157,6 +1157,10 @@ def test_a_run_goes_on_from_its_warmstart_where_its_checkpoint_is_gone(tmp_path)
     assert row["state"] == "stopped: 400 env steps in its curve; its train command goes on from its warmstart.pt " \
                            "(a warm start: the replay buffer refilled)"
     assert dmap.trained_share(dmap.Artifacts(tmp_path / "a"), smoke_cfg().cell, "smoke") == pytest.approx(400 / 600)
+    out = run_cli("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.1", "--seeds", "0", "--profile",
+                  "smoke", "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path / "a"))
+    assert "hopper/simple/sigma0.1/seed0 goes on from its warmstart.pt (a warm start: the replay buffer refilled); " \
+           "its curve: 400 of 600 env steps" in out.stdout, out.stdout
     cfg, runs = smoke_cfg(env_steps=1000), {}   # learning_starts 300: the updates wait until step 700
     for name in ("a", "b"):
         lines = []
