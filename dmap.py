@@ -2177,7 +2177,7 @@ class Artifacts:
             if not stored.exists():
                 continue
             saved = {"config": read_json(stored, "retrain the cell with --force")} if name == self.CONFIG \
-                else _torch_load(stored, peek=True)
+                else _torch_load(stored, peek=True, fix=self._fix(d, name))
             old, wanted = saved["config"], cfg.as_dict()
             diff = config_diff(old, wanted)
             if diff == ["env_steps"] and name == run and saved["run"]["step"] <= cfg.env_steps:
@@ -2190,6 +2190,12 @@ class Artifacts:
                 self.intact(cfg.cell)
                 return "done"
         return "resume" if run == self.CHECKPOINT else "warm" if (d / run).exists() else "new"
+
+    def _fix(self, d, name):
+        """What to do about a corrupt run file `name` of cell directory d."""
+        if name == self.CHECKPOINT and (d / self.WARMSTART).exists():
+            return f"delete it and rerun: the run goes on from the {self.WARMSTART} beside it (a warm start)"
+        return "delete it and rerun (a checkpoint restarts its cell from scratch)"
 
     def how_it_ran(self, cell):
         """The HOW_IT_RUNS values of the run the cell holds (its config.json, else its checkpoint's
@@ -2243,8 +2249,10 @@ class Artifacts:
                     break
             f.close()
             d.mkdir(parents=True, exist_ok=True)
-        for leftover in d.glob(f".{self.CHECKPOINT}.*.tmp"):   # from a trainer killed mid-write (SIGKILL): ~300 MB
-            leftover.unlink(missing_ok=True)              # (only trainers, holding this lock, write them)
+        # from a trainer killed mid-write (SIGKILL; a checkpoint is ~300 MB): only trainers, holding this lock,
+        # write them
+        for leftover in (*d.glob(f".{self.CHECKPOINT}.*.tmp"), *d.glob(f".{self.WARMSTART}.*.tmp")):
+            leftover.unlink(missing_ok=True)
         with f:
             try:
                 yield d
@@ -2513,9 +2521,8 @@ class Resumable:
         budget_from = None
         if status in ("resume", "warm"):
             saved = _torch_load(self.path if status == "resume" else self.warm_path)
-            for name, part in parts.items():
-                if name in saved:
-                    part.load_state_dict(saved[name])
+            for name in parts if status == "resume" else warm:
+                parts[name].load_state_dict(saved[name])
             self.state = RunState.from_dict(saved["run"])
             before = saved["config"].get("env_steps")
             budget_from = before if before != cfg.env_steps else None
@@ -2687,10 +2694,11 @@ def train_sac(cfg, d, status, device, threads, progress, log):
     n_a, n_envs = ENV[cfg.env].dims[1], cfg.num_envs
     with Resumable(d, cfg, status, {"sac": sac, "replay": replay, "rng": RNG(rng)}, log, warm=("sac", "rng")) as run:
         s = run.state
-        if run.warm_started:   # an empty buffer: the policy acts, and updates wait for learning_starts steps
+        if run.warm_started:   # an empty buffer: the next learning_starts steps refill it before updates go on
             s.refill_until = s.step + cfg.learning_starts
-            log(f"{d}: the replay buffer refills with the policy's own {cfg.learning_starts:,} env steps before "
-                f"the updates go on (at env step {s.refill_until:,}; those steps owe none)")
+            log(f"{d}: the replay buffer refills with the next {cfg.learning_starts:,} env steps (the policy's, "
+                f"uniform before learning_starts) before the updates go on at env step {s.refill_until:,}; those "
+                "steps owe none")
         log(_replay_line(replay, cfg, device, threads))
         with _progress(progress, cfg.env_steps, cfg.cell.label) as bar, contextlib.closing(Rollout(
                 cfg.env, cfg.sigma, n_envs, _env_seed(cfg.seed, s.step), time_limit=cfg.time_limit)) as rollout:
@@ -3200,8 +3208,8 @@ def stopped_run(artifacts, cell, profile):
     d, files = artifacts.dir(cell), Artifacts.files(artifacts.dir(cell))
     if not (files.checkpoint.exists() or files.warmstart.exists()):
         return 0.0, None
-    cfg = TrainConfig.for_cell(cell, profile)
     try:
+        cfg = config_to_train(artifacts, cell, profile, log=lambda *_: None)   # the precision it started with
         if artifacts.status(cfg) not in ("resume", "warm"):
             return 0.0, None
     except DmapError as e:

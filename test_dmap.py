@@ -1162,11 +1162,16 @@ def test_a_run_goes_on_from_its_warmstart_where_its_checkpoint_is_gone(tmp_path)
     assert "hopper/simple/sigma0.1/seed0 goes on from its warmstart.pt (a warm start: the replay buffer refilled); " \
            "its curve: 400 of 600 env steps" in out.stdout, out.stdout
     cfg, runs = smoke_cfg(env_steps=1000), {}   # learning_starts 300: the updates wait until step 700
+    b = dmap.Artifacts(tmp_path / "b").dir(cfg.cell)
+    (b / "checkpoint.pt").write_bytes(b"truncated")   # a broken checkpoint hides the warm start: the error says so
+    with pytest.raises(dmap.DmapError, match="corrupt or truncated.*goes on from the warmstart.pt beside it"):
+        dmap.train(cfg, tmp_path / "b", progress=False, log=lambda *_: None)
+    (b / "checkpoint.pt").unlink()
     for name in ("a", "b"):
         lines = []
         runs[name] = _weights_and_curve(dmap.train(cfg, tmp_path / name, progress=False, log=lines.append))
     assert "resuming at env step 400" in lines[0] and "from warmstart.pt, without replay: a warm start" in lines[0]
-    assert "refills with the policy's own 300 env steps before the updates go on (at env step 700" in lines[1]
+    assert "refills with the next 300 env steps" in lines[1] and "updates go on at env step 700" in lines[1]
     assert runs["a"][1] == runs["b"][1] and all(torch.equal(runs["a"][0][k], runs["b"][0][k]) for k in runs["a"][0])
     header, *rows = runs["a"][1]
     updates = {int(r[0]): int(r[header.index("updates")]) for r in rows}
@@ -1832,6 +1837,19 @@ def test_a_stopped_run_is_priced_for_what_it_has_left(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "resumes from its checkpoint" not in out.stdout
     assert "hopper/simple/sigma0.3/seed0 is priced from scratch: " in out.stdout and "another config" in out.stdout
+
+
+def test_a_stopped_run_is_priced_as_it_goes_on_with_the_precision_it_started_with(tmp_path):
+    """A run begun on a CPU with other defaults (precision: native bf16 or not) goes on as it ran
+    (config_to_train), so reproduce prices what it has left, not the whole cell."""
+    cell, artifacts = dmap.Cell("hopper", "dmap", 0.3, 0), dmap.Artifacts(tmp_path)
+    other = "fp32" if dmap.default_precision("dmap") == "bf16" else "bf16"
+    d = artifacts.dir(cell)
+    d.mkdir(parents=True)
+    (d / "curve.csv").write_text(",".join(dmap.CURVE_COLUMNS) + "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n")
+    torch.save({"config": dmap.TrainConfig.for_cell(cell, "medium", precision=other).as_dict(), "run": {"step": 400_000}},
+               d / "warmstart.pt")
+    assert dmap.stopped_run(artifacts, cell, "medium") == (pytest.approx(0.4), None)
 
 
 def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_evaluated(tmp_path, tiny_grid):
