@@ -2197,19 +2197,23 @@ class Artifacts:
             return f"delete it and rerun: the run goes on from the {self.WARMSTART} beside it (a warm start)"
         return "delete it and rerun (a checkpoint restarts its cell from scratch)"
 
-    def how_it_ran(self, cell):
-        """The HOW_IT_RUNS values of the run the cell holds (its config.json, else its checkpoint's
-        config; a key it predates: its legacy value); {} when it holds none or it cannot be read
-        (status() then says why)."""
+    def run_config(self, cell):
+        """The config of the run the cell holds: its config.json, else its checkpoint.pt's, else its
+        warmstart.pt's; None when it holds none. A file that cannot be read raises (DmapError, OSError)."""
         d = self.dir(cell)
+        if (d / self.CONFIG).exists():
+            return read_json(d / self.CONFIG, "")
+        for name in (self.CHECKPOINT, self.WARMSTART):
+            if (d / name).exists():
+                return _torch_load(d / name, peek=True)["config"]
+        return None
+
+    def how_it_ran(self, cell):
+        """The HOW_IT_RUNS values of the run the cell holds (run_config; a key it predates: its
+        legacy value); {} when it holds none or it cannot be read (status() then says why)."""
         with contextlib.suppress(DmapError, OSError, KeyError, TypeError):
-            if (d / self.CONFIG).exists():
-                stored = read_json(d / self.CONFIG, "")
-            elif saved := [d / n for n in (self.CHECKPOINT, self.WARMSTART) if (d / n).exists()]:
-                stored = _torch_load(saved[0], peek=True)["config"]
-            else:
-                return {}
-            return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if applies(k, cell.arch)}
+            if (stored := self.run_config(cell)) is not None:
+                return {k: stored.get(k, LEGACY_CONFIG[k]) for k in HOW_IT_RUNS if applies(k, cell.arch)}
         return {}
 
     def retrain(self, cfg):
@@ -3447,6 +3451,9 @@ def _run_so_far(artifacts, cell):
         so_far = f"{curve['env_step']:,.0f} env steps in its curve"
         values = {"env_steps": int(curve["env_step"]), "updates": int(curve["updates"]),
                   "wall_s": float(curve["wall_s"])}
+    with contextlib.suppress(DmapError, OSError, KeyError, TypeError):   # how the run runs, where it can be read
+        if checkpoint and (stored := artifacts.run_config(cell.source)) is not None:
+            values |= {"profile": stored.get("profile")} | artifacts.how_it_ran(cell.source)
     if now:
         return values | {"state": "training now" + (f": {so_far}" if so_far else "")}
     how = (f"goes on from its {Artifacts.WARMSTART} (a warm start: the replay buffer refilled)" if warm_only

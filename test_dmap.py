@@ -1156,6 +1156,7 @@ def test_a_run_goes_on_from_its_warmstart_where_its_checkpoint_is_gone(tmp_path)
     [row] = dmap.cell_rows(dmap.Artifacts(tmp_path / "a"))
     assert row["state"] == "stopped: 400 env steps in its curve; its train command goes on from its warmstart.pt " \
                            "(a warm start: the replay buffer refilled)"
+    assert (row["profile"], row["precision"], row["env_steps"]) == ("smoke", "fp32", 400)   # read from warmstart.pt
     assert dmap.trained_share(dmap.Artifacts(tmp_path / "a"), smoke_cfg().cell, "smoke") == pytest.approx(400 / 600)
     out = run_cli("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.1", "--seeds", "0", "--profile",
                   "smoke", "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path / "a"))
