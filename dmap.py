@@ -2121,6 +2121,7 @@ class Artifacts:
     # a stopped SAC run without its replay buffer (a few MB, not ~300): small enough to commit, so
     # that the run goes on on another machine (Resumable: a warm start, the buffer refilled)
     WARMSTART = "warmstart.pt"
+    GOES_ON_WARM = f"goes on from its {WARMSTART} (a warm start: the replay buffer refilled)"   # cells, reproduce
     FILES = (META, POLICY, CONFIG, CURVE, CHECKPOINT, WARMSTART)   # CellFiles' order
     EVALS = "eval_sigma*.json"   # and each eval file's name, eval_path's:
     EVAL_NAME = re.compile(rf"eval_sigma([0-9.]+)(?:_bodies(\d+))?(?:_({'|'.join(TESTSETS)}))?\.json")
@@ -3438,7 +3439,7 @@ def _run_so_far(artifacts, cell):
         return {"state": "broken: " + problem}
     files = Artifacts.files(d)
     warm_only = files.warmstart.exists() and not files.checkpoint.exists()
-    checkpoint, now = files.checkpoint.exists() or warm_only, artifacts.training_now(cell.source)
+    checkpoint, now = files.checkpoint.exists() or files.warmstart.exists(), artifacts.training_now(cell.source)
     if not checkpoint and not now and files.curve.exists():
         return {"state": "not trained: a curve without its checkpoint.pt; its train command starts over"}
     curve = last_curve_row(d) if checkpoint else None
@@ -3456,8 +3457,7 @@ def _run_so_far(artifacts, cell):
             values |= {"profile": stored.get("profile")} | artifacts.how_it_ran(cell.source)
     if now:
         return values | {"state": "training now" + (f": {so_far}" if so_far else "")}
-    how = (f"goes on from its {Artifacts.WARMSTART} (a warm start: the replay buffer refilled)" if warm_only
-           else "resumes it")
+    how = Artifacts.GOES_ON_WARM if warm_only else "resumes it"
     return values | {"state": f"stopped: {so_far}; its train command {how}" if so_far else "not trained"}
 
 
@@ -4205,7 +4205,7 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
         done, refused = (0.0, None) if trained(c) else stopped_run(artifacts, c, profile)
         if done > 0:
             how = "resumes from its checkpoint" if Artifacts.files(artifacts.dir(c)).checkpoint.exists() else \
-                f"goes on from its {Artifacts.WARMSTART} (a warm start: the replay buffer refilled)"
+                Artifacts.GOES_ON_WARM
             log(f"  {c.label} {how}; its curve: {training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}")
         elif refused:
             log(f"  {c.label} is priced from scratch: {refused}")
