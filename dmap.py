@@ -78,6 +78,9 @@ PROFILES = {
     "paper": {"env_steps": 10_000_000, "utd": 0.1, "learning_starts": 10_000, "num_envs": 2,
               "log_every": 10_000, "checkpoint_every": 100_000},
 }
+# ...and a SAC run checkpoints at least this often in wall time, so that a crash or a lost
+# machine costs a slow run (DMAP in fp32: ~25 env steps/s, 50 000 steps in ~35 min) this at most
+CHECKPOINT_WALL_S = 15 * 60
 
 # The profile of the committed results (artifacts/): the default of train, reproduce and
 # figures, so that a bare command finds them. smoke is the tests'.
@@ -1811,7 +1814,7 @@ class TrainConfig:
     learning_starts: int = _option("Uniform random env steps before learning.", int)
     num_envs: int = _option("Env worker processes.", int)
     log_every: int = _option("Env steps between curve.csv rows.", int)
-    checkpoint_every: int = _option("Env steps between checkpoints.", int)
+    checkpoint_every: int = _option("Env steps between checkpoints (SAC runs: and every 15 min of wall time).", int)
     # replay, per body (EnvSpec): prioritised for all but ant
     buffer_size: int = _option("Replay capacity (transitions).", int)
     prioritized: bool = None
@@ -2544,7 +2547,7 @@ class Resumable:
         self.state.code.append({"env_step": self.state.step, **code_version(), "machine": machine(),
                                 **({"env_steps_before": budget_from} if budget_from else {}),
                                 **({"warm_start": True} if self.warm_started else {})})
-        self._clock = time.perf_counter()
+        self._clock = self._saved = time.perf_counter()
 
     def __enter__(self):
         self._signals = _stop_signals()
@@ -2564,6 +2567,7 @@ class Resumable:
         """Write checkpoint.pt (and curve.csv, warmstart.pt) atomically; `states` replace parts'
         current ones."""
         self.tick()
+        self._saved = self._clock
         states = {name: part.state_dict() for name, part in self.parts.items()} | states
         if self.state.curve:
             write_atomic(Artifacts.files(self.d).curve, curve_csv(self.state.curve))
@@ -2571,6 +2575,10 @@ class Resumable:
         save_torch_atomic(self.path, head | states)
         if self.warm:
             save_torch_atomic(self.warm_path, head | {name: states[name] for name in self.warm})
+
+    def stale(self):
+        """Whether the last checkpoint (or the start) is CHECKPOINT_WALL_S of wall time old."""
+        return time.perf_counter() - self._saved >= CHECKPOINT_WALL_S
 
     def stop_point(self, where, **states):
         """If a signal came: checkpoint, then raise Interrupted (the CLI exits 128 + signum)."""
@@ -2720,7 +2728,7 @@ def train_sac(cfg, d, status, device, threads, progress, log):
                 run.tick()
                 report(sac)
                 run.stop_point(f"at env step {s.step}")
-                if crossed(s.step, cfg.checkpoint_every, n_envs):
+                if crossed(s.step, cfg.checkpoint_every, n_envs) or run.stale():
                     run.checkpoint()
         run.finish(sac.actor, device, threads, replay_bytes=replay.nbytes())
     log(f"{d}: trained {s.step} env steps, {s.updates} updates in {s.wall_s:.0f} s")

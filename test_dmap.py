@@ -922,6 +922,22 @@ def test_two_identical_runs_give_identical_weights(tmp_path):
     assert all(torch.equal(a[0][k], b[0][k]) for k in a[0])
 
 
+def test_a_slow_run_checkpoints_by_wall_time_too_and_its_numbers_stay_the_same(tmp_path, monkeypatch):
+    cfg = smoke_cfg("hopper", "simple", checkpoint_every=10**6)   # never by env steps
+    saved, real = [], dmap.Resumable.checkpoint
+
+    def spy(run, **states):
+        saved.append(run.state.step)
+        real(run, **states)
+    monkeypatch.setattr(dmap.Resumable, "checkpoint", spy)
+    a = _weights_and_curve(dmap.train(cfg, tmp_path / "a", progress=False, log=lambda *_: None))
+    assert saved == []
+    monkeypatch.setattr(dmap, "CHECKPOINT_WALL_S", 0.0)   # every step is a quarter of an hour late
+    b = _weights_and_curve(dmap.train(cfg, tmp_path / "b", progress=False, log=lambda *_: None))
+    assert saved == list(range(2, 601, 2))
+    assert a[1] == b[1] and all(torch.equal(a[0][k], b[0][k]) for k in a[0])
+
+
 def test_sigterm_checkpoints_and_a_rerun_resumes(tmp_path, monkeypatch):
     args = [sys.executable, dmap.__file__, "train", "--env", "hopper", "--arch", "simple", "--profile", "smoke",
             "--env-steps", "2000", "--learning-starts", "100", "--artifacts", str(tmp_path)]
