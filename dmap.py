@@ -2680,8 +2680,10 @@ class Reporter:
         if row:
             s.curve.append(curve_row(s, sac))
             s.losses = dict(SUMS_ZERO)
-            if self.lines:
-                self.log(f"{cfg.cell.label}: step {s.step}/{cfg.env_steps}, {s.updates} updates, {status}")
+            if self.lines:   # a terminal's bar shows its own ETA
+                left = (cfg.env_steps - s.step) / self.rate / 3600 if self.rate else 0
+                self.log(f"{cfg.cell.label}: step {s.step}/{cfg.env_steps}, {s.updates} updates, {status}"
+                         + (f"; {left:.1f} h left at this row's rate" if left > 0 else ""))
         if self.bar is not None:
             self.bar.update(cfg.num_envs, status)
 

@@ -898,13 +898,15 @@ def test_the_logged_rate_is_of_the_steps_since_the_last_row(monkeypatch):
     clock = iter([0.0, 10.0, 110.0])   # 1000 steps in 10 s, then 1000 in 100 s
     monkeypatch.setattr(dmap.time, "perf_counter", lambda: next(clock))
     monkeypatch.setattr(dmap, "curve_row", lambda s, sac: ())
-    cfg, lines = smoke_cfg(log_every=1000), []
+    cfg, lines = smoke_cfg(log_every=1000, env_steps=3_601_000), []
     state = types.SimpleNamespace(step=0, updates=0, recent=[], curve=[], losses={})
     report = dmap.Reporter(cfg, state, None, True, lines.append)
     for step in (1000, 2000):
         state.step = step
         report(None)
     assert ", 100 steps/s," in lines[0] and ", 10 steps/s," in lines[1], lines
+    assert lines[0].endswith("; 10.0 h left at this row's rate")   # (3 601 000 - 1000) / 100 s
+    assert lines[1].endswith("; 100.0 h left at this row's rate")
 
 
 def _weights_and_curve(d):
