@@ -1215,7 +1215,8 @@ def precision_reason(arch, precision, device_type):
     native = native_bf16(device_type)
     if precision == "bf16":
         return "native bf16 on this " + device_type if native else "asked for, but emulated on this " + device_type
-    return "asked for" if native else f"this {device_type} has no native bf16 (AMX, AVX512-BF16 or CUDA)"
+    return ("asked for, or as the run it resumes started" if native
+            else f"this {device_type} has no native bf16 (AMX, AVX512-BF16 or CUDA)")
 
 
 # The fp32 banded conv (conv "banded") beats the Conv1d from ~32 samples (DMAP, AMD EPYC AVX2:

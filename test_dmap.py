@@ -1286,6 +1286,7 @@ def test_a_run_keeps_its_precision_and_conv_on_a_machine_with_other_defaults(tmp
         in lines[0]
     d = dmap.train(cfg, tmp_path, progress=False, log=lines.append)
     assert "resuming at env step 600" in lines[1]
+    assert any("precision fp32 (asked for, or as the run it resumes started)" in line for line in lines)
     stored = json.loads((d / "config.json").read_text())
     assert (stored["precision"], stored["conv"]) == ("fp32", "banded")
     lines = []
