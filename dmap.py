@@ -2668,21 +2668,22 @@ class Reporter:
         self.cfg, self.s, self.bar, self.log, self.lines = cfg, state, bar, log, progress and bar is None
         if bar is not None:
             bar.update(state.step)
-        self.t0, self.step0, self.rate = time.perf_counter(), state.step, None
+        self.t0, self.step0, self.updates0, self.rate = time.perf_counter(), state.step, state.updates, None
 
     def __call__(self, sac):
         s, cfg = self.s, self.cfg
         row = crossed(s.step, cfg.log_every, cfg.num_envs) or s.step >= cfg.env_steps
         if row:   # the rate since the last row: since the start it would count the fast steps before learning
             now = time.perf_counter()
-            self.rate, self.t0, self.step0 = (s.step - self.step0) / (now - self.t0), now, s.step
+            learning = s.updates > self.updates0   # a row without updates (before learning, a warm refill) runs fast
+            self.rate, self.t0, self.step0, self.updates0 = (s.step - self.step0) / (now - self.t0), now, s.step, s.updates
         status = (f"{self.rate:.0f} steps/s, " if self.rate else "") + (
             "last episode: return {:.0f}, {:.2f} m/s".format(*s.recent[-1]) if s.recent else "no episode finished yet")
         if row:
             s.curve.append(curve_row(s, sac))
             s.losses = dict(SUMS_ZERO)
             if self.lines:   # a terminal's bar shows its own ETA
-                left = (cfg.env_steps - s.step) / self.rate / 3600 if self.rate else 0
+                left = (cfg.env_steps - s.step) / self.rate / 3600 if self.rate and learning else 0
                 self.log(f"{cfg.cell.label}: step {s.step}/{cfg.env_steps}, {s.updates} updates, {status}"
                          + (f"; {left:.1f} h left at this row's rate" if left > 0 else ""))
         if self.bar is not None:

@@ -894,19 +894,21 @@ def test_every_arch_trains_and_writes_a_loadable_cell(tmp_path, env_name, arch):
 
 
 def test_the_logged_rate_is_of_the_steps_since_the_last_row(monkeypatch):
-    """Before learning_starts a step is ~50x faster: a rate since the start would overstate the rest."""
-    clock = iter([0.0, 10.0, 110.0])   # 1000 steps in 10 s, then 1000 in 100 s
+    """Before learning_starts, and in a warm start's refill, a step is ~50x faster: a rate since
+    the start would overstate the rest, and a row without updates prints no time left."""
+    clock = iter([0.0, 10.0, 110.0, 111.0])   # 1000 steps in 10 s, 1000 in 100 s, 1000 in 1 s
     monkeypatch.setattr(dmap.time, "perf_counter", lambda: next(clock))
     monkeypatch.setattr(dmap, "curve_row", lambda s, sac: ())
     cfg, lines = smoke_cfg(log_every=1000, env_steps=3_601_000), []
     state = types.SimpleNamespace(step=0, updates=0, recent=[], curve=[], losses={})
     report = dmap.Reporter(cfg, state, None, True, lines.append)
-    for step in (1000, 2000):
-        state.step = step
+    for step, updates in ((1000, 250), (2000, 500), (3000, 500)):
+        state.step, state.updates = step, updates
         report(None)
-    assert ", 100 steps/s," in lines[0] and ", 10 steps/s," in lines[1], lines
+    assert ", 100 steps/s," in lines[0] and ", 10 steps/s," in lines[1] and ", 1000 steps/s," in lines[2], lines
     assert lines[0].endswith("; 10.0 h left at this row's rate")   # (3 601 000 - 1000) / 100 s
     assert lines[1].endswith("; 100.0 h left at this row's rate")
+    assert "h left" not in lines[2]   # no updates in that row: its rate says nothing of the rest
 
 
 def _weights_and_curve(d):
