@@ -2526,6 +2526,19 @@ def test_dockerfile_runs_the_readmes_install_line():
     assert subprocess.run([sys.executable, "-c", code]).returncode == (0 if torch.version.cuda is None else 1)
 
 
+def test_readme_links_name_its_headings_and_files():
+    """Every in-page link of the README names one of its headings (GitHub's anchors: lower case,
+    punctuation dropped, spaces as hyphens), and every image or file it links is in the repository."""
+    readme = (dmap.ROOT / "README.md").read_text()
+    prose = re.sub(r"^```.*?^```", "", readme, flags=re.M | re.S)   # a "# comment" in a code block is no heading
+    anchors = {re.sub(r"[^\w\- ]", "", h.strip().lower()).replace(" ", "-")
+               for h in re.findall(r"^#{1,6} (.+)$", prose, re.M)}
+    links = re.findall(r"\]\(([^)\s]+)\)", prose)
+    assert [a for a in links if a.startswith("#") and a[1:] not in anchors] == []
+    files = [f for f in links if not f.startswith(("#", "http"))]
+    assert files and [f for f in files if not (dmap.ROOT / f).exists()] == []
+
+
 def test_committed_artifacts_stay_small():
     tracked = subprocess.run(["git", "-C", str(dmap.ROOT), "ls-files", "artifacts"], capture_output=True,
                              text=True).stdout.split()
