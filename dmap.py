@@ -3238,21 +3238,45 @@ def stopped_run(artifacts, cell, profile):
     return float(np.clip(done, 0.0, 1.0)), None
 
 
-def trained_share(artifacts, cell, profile):
-    """The share (0..1) of the cell's training that a rerun of `train` resumes (stopped_run)."""
-    return stopped_run(artifacts, cell, profile)[0]
+def own_pace_left_s(d, env_steps):
+    """Seconds a stopped SAC run in cell directory d has left at its own pace: the wall time per
+    env step over its curve's rows with updates (the CPU, precision and conv it runs with), times
+    the steps it has to go to `env_steps`; None for RMA phase 2 (its curve keeps no wall time) or
+    before two rows with updates (the rows before learning_starts only step the envs)."""
+    try:
+        curve = read_curve(Artifacts.files(d).curve)
+    except DmapError:
+        return None
+    if "wall_s" not in curve.dtype.names:
+        return None
+    rows = curve[curve["updates"] > 0]
+    if len(rows) < 2 or rows["env_step"][-1] <= rows["env_step"][0]:
+        return None
+    pace = (rows["wall_s"][-1] - rows["wall_s"][0]) / (rows["env_step"][-1] - rows["env_step"][0])
+    return float(pace * max(env_steps - rows["env_step"][-1], 0))
+
+
+def left_to_train_s(artifacts, cell, profile, measured=None):
+    """CPU seconds the cell has still to train: a stopped run that `train` resumes, at its own
+    pace (own_pace_left_s; the cost model under-prices an fp32 DMAP cell ~2x) or, where its curve
+    cannot say, for the share it has left; else all of it (_train_cpu_s)."""
+    done, _ = stopped_run(artifacts, cell, profile)
+    if done <= 0:
+        return _train_cpu_s(cell, profile, measured)
+    own = own_pace_left_s(artifacts.dir(cell), TrainConfig.for_cell(cell, profile).env_steps)
+    return own if own is not None else _train_cpu_s(cell, profile, measured) * (1 - done)
 
 
 def estimate_cpu_s(cells, profile, n_bodies=TESTSET_SIZE, trained=lambda cell: False, measured=None,
-                   share=lambda cell: 0.0):
+                   left=None):
     """Rough CPU seconds to fill `cells`: evaluate each, and train the weights each one reads
     (dmap-ne: its dmap cell) and needs (rma: its Oracle), each such cell once and only where
-    `trained(cell)` says it is not trained yet, less the `share(cell)` a stopped run has done
-    (trained_share); `measured`: measured_train_s()."""
+    `trained(cell)` says it is not trained yet; a cell's training costs `left(cell)` (for what a
+    stopped run has left: left_to_train_s), else all of it; `measured`: measured_train_s()."""
     eval_s = len(SIGMAS_TEST) * n_bodies * MAX_EPISODE_STEPS * EST_EVAL_STEP_S   # worst case: no falls
     to_train = {t for c in cells for t in c.trains}
-    return len(cells) * eval_s + sum(_train_cpu_s(c, profile, measured) * (1 - share(c))
-                                     for c in to_train if not trained(c))
+    left = left or (lambda c: _train_cpu_s(c, profile, measured))
+    return len(cells) * eval_s + sum(left(c) for c in to_train if not trained(c))
 
 
 def fill_cell(artifacts, cell, profile, n_bodies, train_missing=True, testset="ours", log=lambda *_: None):
@@ -3545,8 +3569,8 @@ def grid_waves(artifacts, cells, profile, n_bodies, train_missing):
     counting only what it still has to train."""
     measured = measured_train_s(artifacts, profile)
     trained = (lambda c: artifacts.trained(c, profile) is not None) if train_missing else (lambda c: True)
-    share = functools.partial(trained_share, artifacts, profile=profile)
-    cost = {c: estimate_cpu_s([c], profile, n_bodies, trained, measured, share) for c in cells}
+    left = functools.partial(left_to_train_s, artifacts, profile=profile, measured=measured)
+    cost = {c: estimate_cpu_s([c], profile, n_bodies, trained, measured, left) for c in cells}
     return [sorted((c for c in cells if (c.trains != (c,)) == second), key=lambda c: -cost[c])
             for second in (False, True)]
 
@@ -4206,8 +4230,8 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
 
     def trained(c):
         return artifacts.trained(c, profile) is not None
-    share = functools.partial(trained_share, artifacts, profile=profile)
-    cpu_h = estimate_cpu_s(missing, profile, n_bodies, trained, measured, share) / 3600
+    left = functools.partial(left_to_train_s, artifacts, profile=profile, measured=measured)
+    cpu_h = estimate_cpu_s(missing, profile, n_bodies, trained, measured, left) / 3600
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
         f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill"
@@ -4218,7 +4242,8 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
         if done > 0:
             how = "resumes from its checkpoint" if Artifacts.files(artifacts.dir(c)).checkpoint.exists() else \
                 Artifacts.GOES_ON_WARM
-            log(f"  {c.label} {how}; its curve: {training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}")
+            log(f"  {c.label} {how}; its curve: {training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}; "
+                f"about {left(c) / 3600:.1f} h of a core left")
         elif refused:
             log(f"  {c.label} is priced from scratch: {refused}")
     todo = [c for c in cells if before[c] == "trained" or (train_missing and before[c] == "missing")]

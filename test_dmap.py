@@ -1177,7 +1177,7 @@ def test_a_run_goes_on_from_its_warmstart_where_its_checkpoint_is_gone(tmp_path)
     assert row["state"] == "stopped: 400 env steps in its curve; its train command goes on from its warmstart.pt " \
                            "(a warm start: the replay buffer refilled)"
     assert (row["profile"], row["precision"], row["env_steps"]) == ("smoke", "fp32", 400)   # read from warmstart.pt
-    assert dmap.trained_share(dmap.Artifacts(tmp_path / "a"), smoke_cfg().cell, "smoke") == pytest.approx(400 / 600)
+    assert dmap.stopped_run(dmap.Artifacts(tmp_path / "a"), smoke_cfg().cell, "smoke")[0] == pytest.approx(400 / 600)
     out = run_cli("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.1", "--seeds", "0", "--profile",
                   "smoke", "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path / "a"))
     assert "hopper/simple/sigma0.1/seed0 goes on from its warmstart.pt (a warm start: the replay buffer refilled); " \
@@ -1827,32 +1827,38 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "medium") == {}
 
 
-def test_a_stopped_run_is_priced_for_what_it_has_left(tmp_path):
-    """A checkpoint beside a curve at 400 k of the 1 M medium steps: 60 % of the cell is left; under
-    another profile, whose `train` refuses that checkpoint, all of it, and reproduce says why."""
+def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
+    """A checkpoint beside a curve at 400 k of the 1 M medium steps, 10 ms a step since its updates
+    began: 600 k steps are left, 6000 s at that pace; under another profile, whose `train` refuses
+    that checkpoint, all of the cell, and reproduce says why."""
     cell = dmap.Cell("hopper", "simple", 0.3, 0)
     artifacts, d = dmap.Artifacts(tmp_path), dmap.Artifacts(tmp_path).dir(cell)
     d.mkdir(parents=True)
     rows = [[step, step / 100, step // 4, step // 1000, 500.0, 0.3, 0.1, 1.0, -5.0] for step in (200_000, 400_000)]
+    rows.insert(0, [5000, 1.0, 0, 5, 10.0, 0.0, 1.0, "nan", "nan"])   # before learning_starts: steps only
     (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows]))
-    assert dmap.trained_share(artifacts, cell, "medium") == 0.0          # no checkpoint: nothing resumes
+    assert dmap.stopped_run(artifacts, cell, "medium")[0] == 0.0          # no checkpoint: nothing resumes
     (d / "checkpoint.pt").write_bytes(b"a stand-in that is no checkpoint")
     assert dmap.stopped_run(artifacts, cell, "medium")[0] == 0.0          # train would refuse it too
     assert "corrupt or truncated" in dmap.stopped_run(artifacts, cell, "medium")[1]
     # what status() reads of a checkpoint: its config and its step
     torch.save({"config": dmap.TrainConfig.for_cell(cell, "medium").as_dict(), "run": {"step": 400_000}},
                d / "checkpoint.pt")
-    share = functools.partial(dmap.trained_share, artifacts, profile="medium")
-    assert share(cell) == pytest.approx(0.4)
-    full = dmap.estimate_cpu_s([cell], "medium")
-    eval_s = full - dmap._train_cpu_s(cell, "medium")
-    assert dmap.estimate_cpu_s([cell], "medium", share=share) == pytest.approx(eval_s + 0.6 * (full - eval_s))
+    assert dmap.stopped_run(artifacts, cell, "medium") == (pytest.approx(0.4), None)
+    assert dmap.left_to_train_s(artifacts, cell, "medium") == pytest.approx(600_000 * 0.01)
+    eval_s = dmap.estimate_cpu_s([cell], "medium") - dmap._train_cpu_s(cell, "medium")
+    left = functools.partial(dmap.left_to_train_s, artifacts, profile="medium")
+    assert dmap.estimate_cpu_s([cell], "medium", left=left) == pytest.approx(eval_s + 6000)
+    (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows[:2]]))
+    # cut at 200 k, one row with updates gives no pace: the cost model, for the 80 % left
+    assert dmap.left_to_train_s(artifacts, cell, "medium") == pytest.approx(0.8 * dmap._train_cpu_s(cell, "medium"))
+    (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows]))
     args = ("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.3", "--seeds", "0",
             "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path))
     out = run_cli(*args)
     assert out.returncode == 0, out.stderr
     assert "hopper/simple/sigma0.3/seed0 resumes from its checkpoint; its curve: 400,000 of 1,000,000 env steps" \
-        in out.stdout
+        in out.stdout and "; about 1.7 h of a core left" in out.stdout
     share, why = dmap.stopped_run(artifacts, cell, "paper")   # medium's UTD 0.25 is not paper's 0.1
     assert share == 0.0 and "another config" in why and "utd" in why
     out = run_cli(*args, "--profile", "paper")
