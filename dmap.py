@@ -590,13 +590,15 @@ def _mjcf_file(text):
 # The stock robot loads its MJCF once; ours loads the perturbed one at every reset by pointing
 # the stock loader at a fresh file (os.path.join keeps an absolute path as it is).
 class MorphRobot:
-    """Mixin over a stock robot: `xml` is the body to load at the next reset."""
+    """Mixin over a stock robot: `xml` is the body to load at the next reset; its per-step calls
+    to PyBullet batched."""
     xml = None
     upright = False   # its record's rule
 
     def __init__(self):
         super().__init__()
         self.torso_name = self.robot_name
+        self._batch = None
 
     def reset(self, bullet_client):
         for body in self.objects:
@@ -604,9 +606,65 @@ class MorphRobot:
         # The env's addToScene(floor) renamed the robot after the floor: undo it, or the
         # torso is not found in the new body.
         self.robot_body, self.doneLoading, self.robot_name = None, 0, self.torso_name
+        self._batch = None
         with _mjcf_file(self.xml) as path:
             self.model_xml = path
             return super().reset(bullet_client)
+
+    def batch(self):
+        """The loaded body's joints and parts as index arrays, built at its first calc_state (after
+        the stock reset has set each joint's power_coef) and again once the env's addToScene has
+        added the floor's parts: what the stock robot asks PyBullet one joint and one part at a time."""
+        if self._batch is None or self._batch["n_parts"] != len(self.parts):
+            joints, parts = self.ordered_joints, list(self.parts.values())
+            groups = {}   # parts by (body, is its base): one PyBullet call each
+            for k, part in enumerate(parts):
+                groups.setdefault((part.bodies[part.bodyIndex], part.bodyPartIndex == -1), []).append(k)
+            self._batch = {
+                "body": joints[0].bodies[joints[0].bodyIndex], "joints": [j.jointIndex for j in joints],
+                "lower": np.array([j.lowerLimit for j in joints]),
+                "span": np.array([j.upperLimit - j.lowerLimit for j in joints]),
+                "power": self.power * np.array([j.power_coef for j in joints]), "n_parts": len(parts),
+                "groups": [(body, base, rows, [parts[k].bodyPartIndex for k in rows])
+                           for (body, base), rows in groups.items()]}
+        return self._batch
+
+    def apply_action(self, a):
+        """The stock torques (power x power_coef x clip(a)), set in one call."""
+        assert np.isfinite(a).all()
+        b = self.batch()
+        self._p.setJointMotorControlArray(b["body"], b["joints"], pybullet.TORQUE_CONTROL,
+                                          forces=b["power"] * np.clip(a, -1, +1).astype(np.float64))
+
+    def calc_state(self):
+        """The stock WalkerBase.calc_state, bit for bit (test), its joint and part loops batched:
+        one getJointStates and one getLinkStates where the stock robot calls PyBullet per joint and
+        per part (the most of an env step outside the physics)."""
+        b, client = self.batch(), self._p
+        q, qd = itertools.islice(zip(*client.getJointStates(b["body"], b["joints"])), 2)
+        j = np.empty((len(q), 2), dtype=np.float32)   # per joint: position scaled to [-1, 1] between its limits, speed / 10
+        j[:, 0], j[:, 1] = 2 * (np.array(q) - b["lower"]) / b["span"] - 1.0, 0.1 * np.array(qd)
+        j = j.ravel()
+        self.joint_speeds, self.joints_at_limit = j[1::2], np.count_nonzero(np.abs(j[0::2]) > 0.99)
+        parts_xyz = np.empty((b["n_parts"], 3))
+        for body, base, rows, links in b["groups"]:
+            parts_xyz[rows] = (client.getBasePositionAndOrientation(body)[0] if base else
+                               [state[0] for state in client.getLinkStates(body, links)])
+        torso = self.robot_body.pose()
+        self.body_xyz = (parts_xyz[:, 0].mean(), parts_xyz[:, 1].mean(), torso.xyz()[2])   # torso z: the more telling
+        self.body_real_xyz, self.body_rpy = torso.xyz(), torso.rpy()
+        z = self.body_xyz[2]
+        if self.initial_z is None:
+            self.initial_z = z
+        roll, pitch, yaw = self.body_rpy
+        dy, dx = self.walk_target_y - self.body_xyz[1], self.walk_target_x - self.body_xyz[0]
+        self.walk_target_theta, self.walk_target_dist = np.arctan2(dy, dx), np.linalg.norm([dy, dx])
+        angle_to_target = self.walk_target_theta - yaw
+        to_torso = np.array([[np.cos(-yaw), -np.sin(-yaw), 0], [np.sin(-yaw), np.cos(-yaw), 0], [0, 0, 1]])
+        vx, vy, vz = np.dot(to_torso, self.robot_body.speed())   # the speed in the torso's heading
+        more = np.array([z - self.initial_z, np.sin(angle_to_target), np.cos(angle_to_target),
+                         0.3 * vx, 0.3 * vy, 0.3 * vz, roll, pitch], dtype=np.float32)
+        return np.clip(np.concatenate([more, j, self.feet_contact]), -5, +5)
 
     def alive_bonus(self, z, pitch):
         if self.upright:   # relative to the perturbed body's own start height

@@ -132,6 +132,31 @@ def test_zero_perturbation_replays_stock_env(env_name):
             o2, _ = stock.reset()
 
 
+@pytest.mark.parametrize("env_name", ENVS)
+def test_the_batched_robot_steps_as_the_stock_robot_does_bit_for_bit(env_name):
+    """MorphRobot's calc_state and apply_action (one PyBullet call per step where the stock robot
+    makes one per joint and per part) against the stock WalkerBase methods on the same perturbed
+    bodies: 600 steps of actions beyond [-1, 1], falls, resets and a switch of body mid-episode give
+    the same observations, rewards, ends and distances, bit for bit."""
+    from pybullet_envs_gymnasium.robot_locomotors import WalkerBase
+    cls = dmap.ENV_CLASSES[env_name]
+    stock_robot = type("StockRobot", (cls.robot_class,), {"calc_state": WalkerBase.calc_state,
+                                                          "apply_action": WalkerBase.apply_action})
+    runs = []
+    for env in (cls(sigma=0.3), type("Stock", (cls,), {"robot_class": stock_robot})(sigma=0.3)):
+        rng, seen = np.random.default_rng(3), [env.reset(seed=3)[0]]
+        for t, a in enumerate(rng.uniform(-1.5, 1.5, (600, env.action_space.shape[0])).astype(np.float32)):
+            obs, reward, terminated, _, info = env.step(a)
+            seen.append(np.concatenate([obs, [reward, terminated, info["distance"]]]))
+            if terminated or t % 200 == 199:
+                seen.append(env.reset()[0])
+            if t == 100:
+                seen.append(env.set_morphology(rng.uniform(-0.3, 0.3, len(dmap.ENV[env_name].names))))
+        runs.append(np.concatenate(seen))
+        env.close()
+    np.testing.assert_array_equal(*runs)
+
+
 def _shapes(client, body):
     """{link name: [(length, radius) of each visual shape]} and {link name: link frame position}."""
     names = {-1: client.getBodyInfo(body)[0].decode()}
