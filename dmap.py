@@ -3549,6 +3549,8 @@ def _run_so_far(artifacts, cell):
     with contextlib.suppress(DmapError, OSError, KeyError, TypeError):   # how the run runs, where it can be read
         if checkpoint and (stored := artifacts.run_config(cell.source)) is not None:
             values |= {"profile": stored.get("profile")} | artifacts.how_it_ran(cell.source)
+            if "env_steps" in values and (left := own_pace_left_s(d, stored["env_steps"])) is not None:
+                so_far += f", about {left / 3600:.1f} h of a core left at its pace"
     if now:
         return values | {"state": "training now" + (f": {so_far}" if so_far else "")}
     how = Artifacts.GOES_ON_WARM if warm_only else "resumes it"

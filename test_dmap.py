@@ -1910,7 +1910,8 @@ def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_eval
     artifacts = dmap.Artifacts(tmp_path)
     stopped, running, unreadable, rma = (dmap.Cell("hopper", "simple", 0.3, 5), dmap.Cell("hopper", "simple", 0.3, 6),
                                          dmap.Cell("hopper", "simple", 0.3, 7), dmap.Cell("hopper", "rma", 0.3, 0))
-    curves = {stopped: ",".join(dmap.CURVE_COLUMNS) + "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n",
+    curves = {stopped: ",".join(dmap.CURVE_COLUMNS) + "\n200000,3600,50000,200,400,0.2,0.1,1,-5"
+                       "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n",
               running: ",".join(dmap.CURVE_COLUMNS) + "\n400000,7200,100000,400,500,0.3,0.1,1,-5\n",
               unreadable: "not a curve", rma: "round,env_step,samples,student_return,regression_loss\n2,5000,9000,300,0.1\n"}
     for cell, curve in curves.items():   # a run's curve beside its checkpoint
@@ -1918,6 +1919,9 @@ def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_eval
         d.mkdir(parents=True)
         (d / "curve.csv").write_text(curve)
         (d / "checkpoint.pt").write_bytes(b"a stand-in: only its presence is read")
+    # a readable checkpoint (its config, as status reads it) at medium's 1 M steps: 18 ms a step
+    torch.save({"config": dmap.TrainConfig.for_cell(stopped, "medium").as_dict(), "run": {"step": 400_000}},
+               artifacts.dir(stopped) / "checkpoint.pt")
     broken = artifacts.dir(dmap.Cell("hopper", "oracle", 0.3, 1))
     (broken / "policy.pt").write_bytes(b"not the policy meta.json names")
     (tmp_path / "hopper" / "simple" / "sigma0.3" / "seed0_old").mkdir()
@@ -1933,7 +1937,9 @@ def test_cells_say_how_each_cell_was_made_how_far_a_run_got_and_where_it_is_eval
         "updates": meta["updates"], "wall_s": meta["wall_s"], "cpu": None, "precision": "fp32", "conv": None,
         "evaluated": "ours (3 bodies): 0.1, 0.3, 0.5, 0.7"}
     assert rows["hopper/simple/sigma0.3/seed0"]["cpu"] == "{cpu_model}, {torch_cpu_capability}".format(**dmap.machine())
-    assert rows[stopped.label]["state"] == "stopped: 400,000 env steps in its curve; its train command resumes it"
+    assert rows[stopped.label]["state"] == ("stopped: 400,000 env steps in its curve, about 3.0 h of a core left "
+                                            "at its pace; its train command resumes it")
+    assert rows[stopped.label]["profile"] == "medium"
     assert rows[running.label]["state"] == "training now: 400,000 env steps in its curve"
     assert (rows[running.label]["env_steps"], rows[running.label]["updates"], rows[running.label]["wall_s"]) == (
         400000, 100000, 7200)
