@@ -1958,7 +1958,7 @@ class TrainConfig:
             raise DmapError(f"--precision bf16 applies to {' and '.join(archs_with('bf16'))}, "
                             f"not {self.arch}: {why}")
         if self.precision == "bf16" and self.batch_size < BF16_MIN_BATCH:
-            raise DmapError(f"--precision bf16 runs batches of at least {BF16_MIN_BATCH} in bf16; --batch-size "
+            raise DmapError(f"--precision bf16 runs batches of at least {BF16_MIN_BATCH} in bf16; batch_size "
                             f"{self.batch_size} would run fp32 while the config said bf16: use --precision fp32")
 
     @property

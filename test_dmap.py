@@ -1257,10 +1257,10 @@ def test_a_squared_error_cell_is_refused_for_a_huber_config(tmp_path):
         smoke_cfg(attention="released")
     with pytest.raises(dmap.DmapError, match="--precision bf16 applies to tcn and dmap, not simple"):
         smoke_cfg(precision="bf16")
-    # bf16 that would never run is refused, not recorded: RMA's batches of 32, a --batch-size below 64
+    # bf16 that would never run is refused, not recorded: RMA's batches of 32, a batch_size below 64
     with pytest.raises(dmap.DmapError, match="RMA phase 2 fits its adapter on batches of 32"):
         smoke_cfg(arch="rma", precision="bf16")
-    with pytest.raises(dmap.DmapError, match="--batch-size 32 would run fp32"):
+    with pytest.raises(dmap.DmapError, match="batch_size 32 would run fp32"):
         smoke_cfg(arch="dmap", precision="bf16", batch_size=32)
     with pytest.raises(dmap.DmapError, match="unknown critic_loss"):
         smoke_cfg(critic_loss="l1")
