@@ -269,6 +269,7 @@ with _quiet_stdout():
     import pybullet_envs_gymnasium  # noqa: E402,F401  (registers the stock *BulletEnv-v0 ids)
     from pybullet_envs_gymnasium import gym_locomotion_envs as stock_envs  # noqa: E402
     from pybullet_envs_gymnasium import robot_locomotors as stock_robots  # noqa: E402
+    from pybullet_envs_gymnasium import env_bases as stock_env_bases  # noqa: E402
 
 
 _BASE_STATE = ("elevation", "sin_alpha", "cos_alpha", "v_x", "v_y", "v_z", "roll", "pitch")
@@ -699,15 +700,23 @@ class MorphEnv:
         else:
             p = sample_morphology(self.env_name, self.sigma, self._morph_rng)
         self.robot.xml, self._lift = perturbed_mjcf(self.env_name, p)
-        self.stateId = -1  # the stock reset would restore a snapshot of the previous body
         with _quiet_stdout() if self.physicsClientId < 0 else contextlib.nullcontext():
-            obs, info = super().reset(seed=seed, options=options)
-        self._p.removeState(self.stateId)
-        self.stateId = -1
+            obs, info = self._reset_scene(seed, options)
         self.morphology = p
         self._x0, self._steps = float(self.robot.body_real_xyz[0]), 0
         self._masses = None   # the new body has the old one's id
         return obs, {"morphology": p.copy()}
+
+    def _reset_scene(self, seed, options):
+        """The stock WalkerBaseBulletEnv.reset without its snapshot of the world: it saves one at
+        the first reset and restores it at every other, which here would bring back the previous
+        body; saving one only to drop it cost 1.4-2.5 ms of a 10-14 ms reset."""
+        obs, info = stock_env_bases.MJCFBaseBulletEnv.reset(self, seed=seed, options=options)
+        self.parts, self.jdict, self.ordered_joints, self.robot_body = self.robot.addToScene(
+            self._p, self.stadium_scene.ground_plane_mjcf)
+        self.ground_ids = {(self.parts[f].bodies[self.parts[f].bodyIndex], self.parts[f].bodyPartIndex)
+                           for f in self.foot_ground_object_names}
+        return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = super().step(action)
