@@ -269,7 +269,6 @@ with _quiet_stdout():
     import pybullet_envs_gymnasium  # noqa: E402,F401  (registers the stock *BulletEnv-v0 ids)
     from pybullet_envs_gymnasium import gym_locomotion_envs as stock_envs  # noqa: E402
     from pybullet_envs_gymnasium import robot_locomotors as stock_robots  # noqa: E402
-    from pybullet_envs_gymnasium import env_bases as stock_env_bases  # noqa: E402
 
 
 _BASE_STATE = ("elevation", "sin_alpha", "cos_alpha", "v_x", "v_y", "v_z", "roll", "pitch")
@@ -607,17 +606,21 @@ class MorphRobot:
         # The env's addToScene(floor) renamed the robot after the floor: undo it, or the
         # torso is not found in the new body.
         self.robot_body, self.doneLoading, self.robot_name = None, 0, self.torso_name
-        self._batch = None
         with _mjcf_file(self.xml) as path:
             self.model_xml = path
             return super().reset(bullet_client)
 
+    def addToScene(self, bullet_client, bodies):
+        self._batch = None   # new parts or a new body: batch() reads them again
+        return super().addToScene(bullet_client, bodies)
+
     def batch(self):
-        """The loaded body's joints and parts as index arrays, built at its first calc_state (after
-        the stock reset has set each joint's power_coef) and again once the env's addToScene has
-        added the floor's parts: what the stock robot asks PyBullet one joint and one part at a time."""
-        if self._batch is None or self._batch["n_parts"] != len(self.parts):
+        """The loaded body's joints and parts as index arrays, built at the first calc_state after
+        each addToScene (the stock reset has set each joint's power_coef by then): what the stock
+        robot asks PyBullet one joint and one part at a time."""
+        if self._batch is None:
             joints, parts = self.ordered_joints, list(self.parts.values())
+            assert len({j.bodies[j.bodyIndex] for j in joints}) == 1, "joints on one body: one getJointStates"
             groups = {}   # parts by (body, is its base): one PyBullet call each
             for k, part in enumerate(parts):
                 groups.setdefault((part.bodies[part.bodyIndex], part.bodyPartIndex == -1), []).append(k)
@@ -642,6 +645,7 @@ class MorphRobot:
         one getJointStates and one getLinkStates where the stock robot calls PyBullet per joint and
         per part (the most of an env step outside the physics)."""
         b, client = self.batch(), self._p
+        # getJointStates: per joint (position, speed, reaction forces, torque); zip(*) transposes it in C
         q, qd = itertools.islice(zip(*client.getJointStates(b["body"], b["joints"])), 2)
         j = np.empty((len(q), 2), dtype=np.float32)   # per joint: position scaled to [-1, 1] between its limits, speed / 10
         j[:, 0], j[:, 1] = 2 * (np.array(q) - b["lower"]) / b["span"] - 1.0, 0.1 * np.array(qd)
@@ -710,8 +714,9 @@ class MorphEnv:
     def _reset_scene(self, seed, options):
         """The stock WalkerBaseBulletEnv.reset without its snapshot of the world: it saves one at
         the first reset and restores it at every other, which here would bring back the previous
-        body; saving one only to drop it cost 1.4-2.5 ms of a 10-14 ms reset."""
-        obs, info = stock_env_bases.MJCFBaseBulletEnv.reset(self, seed=seed, options=options)
+        body (saving one only to drop it took 1.4-2.5 ms a reset). Its two rendering toggles around
+        the floor's addToScene are left out too: they end where they began."""
+        obs, info = stock_envs.MJCFBaseBulletEnv.reset(self, seed=seed, options=options)
         self.parts, self.jdict, self.ordered_joints, self.robot_body = self.robot.addToScene(
             self._p, self.stadium_scene.ground_plane_mjcf)
         self.ground_ids = {(self.parts[f].bodies[self.parts[f].bodyIndex], self.parts[f].bodyPartIndex)
@@ -3306,21 +3311,24 @@ def stopped_run(artifacts, cell, profile):
 
 
 def own_pace_left_s(d, env_steps):
-    """Seconds a stopped SAC run in cell directory d has left at its own pace: the wall time per
-    env step over its curve's rows with updates (the CPU, precision and conv it runs with), times
-    the steps it has to go to `env_steps`; None for RMA phase 2 (its curve keeps no wall time) or
-    before two rows with updates (the rows before learning_starts only step the envs)."""
+    """Wall seconds a stopped SAC run in cell directory d has left at its own pace: the wall time
+    per env step over the stretches between curve rows in which it updated throughout (the CPUs,
+    precision and conv it has run with; not the env-only steps up to learning_starts or a warm
+    start's refill), times the steps it has to go to `env_steps`; None for RMA phase 2 (its curve
+    keeps no wall time) or before such a stretch."""
     try:
         curve = read_curve(Artifacts.files(d).curve)
     except DmapError:
         return None
-    if "wall_s" not in curve.dtype.names:
+    if "wall_s" not in curve.dtype.names or len(curve) < 2:
         return None
-    rows = curve[curve["updates"] > 0]
-    if len(rows) < 2 or rows["env_step"][-1] <= rows["env_step"][0]:
+    dt, steps = np.diff(curve["wall_s"]), np.diff(curve["env_step"])
+    updates = curve["updates"]
+    updating = (updates[:-1] > 0) & (np.diff(updates) > 0) & (dt > 0) & (steps > 0)
+    if not updating.any():
         return None
-    pace = (rows["wall_s"][-1] - rows["wall_s"][0]) / (rows["env_step"][-1] - rows["env_step"][0])
-    return float(pace * max(env_steps - rows["env_step"][-1], 0))
+    pace = dt[updating].sum() / steps[updating].sum()
+    return float(pace * max(env_steps - curve["env_step"][-1], 0))
 
 
 def left_to_train_s(artifacts, cell, profile, measured=None):
@@ -3558,7 +3566,8 @@ def _run_so_far(artifacts, cell):
     with contextlib.suppress(DmapError, OSError, KeyError, TypeError):   # how the run runs, where it can be read
         if checkpoint and (stored := artifacts.run_config(cell.source)) is not None:
             values |= {"profile": stored.get("profile")} | artifacts.how_it_ran(cell.source)
-            if "env_steps" in values and (left := own_pace_left_s(d, stored["env_steps"])) is not None:
+            budget_steps = TrainConfig.for_cell(cell.source, stored["profile"]).env_steps   # what train resumes to
+            if "env_steps" in values and (left := own_pace_left_s(d, budget_steps)) is not None:
                 so_far += f", about {left / 3600:.1f} h of a core left at its pace"
     if now:
         return values | {"state": "training now" + (f": {so_far}" if so_far else "")}

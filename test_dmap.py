@@ -135,15 +135,24 @@ def test_zero_perturbation_replays_stock_env(env_name):
 @pytest.mark.parametrize("env_name", ENVS)
 def test_the_batched_robot_steps_as_the_stock_robot_does_bit_for_bit(env_name):
     """MorphRobot's calc_state and apply_action (one PyBullet call per step where the stock robot
-    makes one per joint and per part) against the stock WalkerBase methods on the same perturbed
-    bodies: 600 steps of actions beyond [-1, 1], falls, resets and a switch of body mid-episode give
-    the same observations, rewards, ends and distances, bit for bit."""
+    makes one per joint and per part) and MorphEnv's reset without the stock snapshot, against the
+    stock WalkerBase methods and the stock env reset (its snapshot saved, then dropped) on the same
+    perturbed bodies: 600 steps of actions beyond [-1, 1], falls, resets and a switch of body
+    mid-episode give the same observations, rewards, ends and distances, bit for bit."""
+    from pybullet_envs_gymnasium.gym_locomotion_envs import WalkerBaseBulletEnv
     from pybullet_envs_gymnasium.robot_locomotors import WalkerBase
+
+    def stock_reset(env, seed, options):
+        env.stateId = -1   # else it would restore the previous body
+        out = WalkerBaseBulletEnv.reset(env, seed=seed, options=options)
+        env._p.removeState(env.stateId)
+        return out
     cls = dmap.ENV_CLASSES[env_name]
     stock_robot = type("StockRobot", (cls.robot_class,), {"calc_state": WalkerBase.calc_state,
                                                           "apply_action": WalkerBase.apply_action})
+    stock = type("Stock", (cls,), {"robot_class": stock_robot, "_reset_scene": stock_reset})
     runs = []
-    for env in (cls(sigma=0.3), type("Stock", (cls,), {"robot_class": stock_robot})(sigma=0.3)):
+    for env in (cls(sigma=0.3), stock(sigma=0.3)):
         rng, seen = np.random.default_rng(3), [env.reset(seed=3)[0]]
         for t, a in enumerate(rng.uniform(-1.5, 1.5, (600, env.action_space.shape[0])).astype(np.float32)):
             obs, reward, terminated, _, info = env.step(a)
@@ -1861,7 +1870,10 @@ def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
     d.mkdir(parents=True)
     rows = [[step, step / 100, step // 4, step // 1000, 500.0, 0.3, 0.1, 1.0, -5.0] for step in (200_000, 400_000)]
     rows.insert(0, [5000, 1.0, 0, 5, 10.0, 0.0, 1.0, "nan", "nan"])   # before learning_starts: steps only
-    (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows]))
+
+    def write_curve(rows):
+        (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows]))
+    write_curve(rows)
     assert dmap.stopped_run(artifacts, cell, "medium")[0] == 0.0          # no checkpoint: nothing resumes
     (d / "checkpoint.pt").write_bytes(b"a stand-in that is no checkpoint")
     assert dmap.stopped_run(artifacts, cell, "medium")[0] == 0.0          # train would refuse it too
@@ -1874,10 +1886,14 @@ def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
     eval_s = dmap.estimate_cpu_s([cell], "medium") - dmap._train_cpu_s(cell, "medium")
     left = functools.partial(dmap.left_to_train_s, artifacts, profile="medium")
     assert dmap.estimate_cpu_s([cell], "medium", left=left) == pytest.approx(eval_s + 6000)
-    (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows[:2]]))
-    # cut at 200 k, one row with updates gives no pace: the cost model, for the 80 % left
+    # a warm start's refill (the updates counter standing still) and a wall clock that went back
+    # (a spliced curve) are left out of the pace
+    write_curve(rows[:2] + [[210_000, 2010, 50_000, 210, 0, 0, 0, 1, -5], [220_000, 1900, 52_500, 220, 0, 0, 0, 1, -5],
+                            [400_000, 3700, 97_500, 400, 0, 0, 0, 1, -5]])
+    assert dmap.own_pace_left_s(d, 1_000_000) == pytest.approx(600_000 * 1800 / 180_000)
+    write_curve(rows[:2])   # cut at 200 k, one row with updates gives no pace: the model, for the 80 % left
     assert dmap.left_to_train_s(artifacts, cell, "medium") == pytest.approx(0.8 * dmap._train_cpu_s(cell, "medium"))
-    (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [",".join(map(str, r)) for r in rows]))
+    write_curve(rows)
     args = ("reproduce", "--envs", "hopper", "--archs", "simple", "--sigmas", "0.3", "--seeds", "0",
             "--tables", "tab:simple_oracle", "--out", str(tmp_path / "t"), "--artifacts", str(tmp_path))
     out = run_cli(*args)
