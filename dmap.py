@@ -3647,7 +3647,8 @@ def grid_waves(artifacts, cells, profile, n_bodies, train_missing):
     counting only what it still has to train."""
     measured = measured_train_s(artifacts, profile)
     trained = (lambda c: artifacts.trained(c, profile) is not None) if train_missing else (lambda c: True)
-    left = functools.partial(left_to_train_s, artifacts, profile=profile, measured=measured)
+    # cached: a dmap cell is priced again for its dmap-ne cell
+    left = functools.cache(functools.partial(left_to_train_s, artifacts, profile=profile, measured=measured))
     cost = {c: estimate_cpu_s([c], profile, n_bodies, trained, measured, left) for c in cells}
     return [sorted((c for c in cells if (c.trains != (c,)) == second), key=lambda c: -cost[c])
             for second in (False, True)]
@@ -4308,7 +4309,8 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
 
     def trained(c):
         return artifacts.trained(c, profile) is not None
-    left = functools.partial(left_to_train_s, artifacts, profile=profile, measured=measured)
+    # cached: each stopped run is priced here and again in its log line below
+    left = functools.cache(functools.partial(left_to_train_s, artifacts, profile=profile, measured=measured))
     cpu_h = estimate_cpu_s(missing, profile, n_bodies, trained, measured, left) / 3600
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
