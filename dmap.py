@@ -655,9 +655,9 @@ class MorphRobot:
         for body, base, rows, links in b["groups"]:
             parts_xyz[rows] = (client.getBasePositionAndOrientation(body)[0] if base else
                                [state[0] for state in client.getLinkStates(body, links)])
-        torso = self.robot_body.pose()
-        self.body_xyz = (parts_xyz[:, 0].mean(), parts_xyz[:, 1].mean(), torso.xyz()[2])   # torso z: the more telling
-        self.body_real_xyz, self.body_rpy = torso.xyz(), torso.rpy()
+        torso = self.robot_body.get_pose()   # one read where the stock robot reads it three times
+        self.body_xyz = (parts_xyz[:, 0].mean(), parts_xyz[:, 1].mean(), torso[2])   # torso z: the more telling
+        self.body_real_xyz, self.body_rpy = torso[:3], pybullet.getEulerFromQuaternion(torso[3:])
         z = self.body_xyz[2]
         if self.initial_z is None:
             self.initial_z = z
