@@ -3255,16 +3255,21 @@ EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
 
 
 def measured_train_s(artifacts, profile):
-    """{(env, arch): the median wall time (s) of the cells of `profile` trained under artifacts}, from
-    their meta.json: what a cell took, one thread each, two trainers on a 2-core machine."""
-    times = {}
+    """{(env, arch): seconds to train a cell of that kind, one thread, two trainers on a 2-core
+    machine}: the median wall time of the cells of `profile` trained under artifacts (meta.json);
+    for a kind with none trained yet, the median over its stopped runs of their own pace
+    (own_pace_s, at the precision and conv each runs with) times the budget's env steps."""
+    times, paced = {}, {}
     for d in artifacts.cell_dirs():
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
             cell = Artifacts.cell_at(d)
             meta = artifacts.meta(cell, profile)   # a pilot of another budget does not count
             if meta is not None and meta["wall_s"] > 0:
                 times.setdefault((cell.env, cell.arch), []).append(float(meta["wall_s"]))
-    return {key: float(np.median(v)) for key, v in times.items()}
+            elif meta is None and stopped_run(artifacts, cell, profile)[0] > 0 and (pace := own_pace_s(d)):
+                paced.setdefault((cell.env, cell.arch), []).append(
+                    pace[0] * TrainConfig.for_cell(cell, profile).env_steps)
+    return {key: float(np.median(v)) for key, v in (paced | times).items()}
 
 
 def _update_s(arch, env_name):
@@ -3310,12 +3315,11 @@ def stopped_run(artifacts, cell, profile):
     return float(np.clip(done, 0.0, 1.0)), None
 
 
-def own_pace_left_s(d, env_steps):
-    """Wall seconds a stopped SAC run in cell directory d has left at its own pace: the wall time
-    per env step over the stretches between curve rows in which it updated throughout (the CPUs,
-    precision and conv it has run with; not the env-only steps up to learning_starts or a warm
-    start's refill), times the steps it has to go to `env_steps`; None for RMA phase 2 (its curve
-    keeps no wall time) or before such a stretch."""
+def own_pace_s(d):
+    """(wall seconds per env step, last env step) of the SAC run in cell directory d, over the
+    stretches between curve rows in which it updated throughout (the CPUs, precision and conv it
+    has run with; not the env-only steps up to learning_starts or a warm start's refill); None for
+    RMA phase 2 (its curve keeps no wall time) or before such a stretch."""
     try:
         curve = read_curve(Artifacts.files(d).curve)
     except DmapError:
@@ -3327,8 +3331,15 @@ def own_pace_left_s(d, env_steps):
     updating = (updates[:-1] > 0) & (np.diff(updates) > 0) & (dt > 0) & (steps > 0)
     if not updating.any():
         return None
-    pace = dt[updating].sum() / steps[updating].sum()
-    return float(pace * max(env_steps - curve["env_step"][-1], 0))
+    return float(dt[updating].sum() / steps[updating].sum()), int(curve["env_step"][-1])
+
+
+def own_pace_left_s(d, env_steps):
+    """Wall seconds a stopped SAC run in cell directory d has left to `env_steps` at its own pace
+    (own_pace_s); None where its curve gives no pace."""
+    if (pace := own_pace_s(d)) is None:
+        return None
+    return pace[0] * max(env_steps - pace[1], 0)
 
 
 def left_to_train_s(artifacts, cell, profile, measured=None):
@@ -4315,7 +4326,8 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     log(f"grid: {len(envs)} env x {len(archs)} arch x {len(sigmas)} sigma x {len(seeds)} seed = "
         f"{len(cells)} cells, profile {profile}; evaluated {counts['evaluated']}, trained but not "
         f"evaluated {counts['trained']}, missing {counts['missing']} (about {cpu_h:.1f} CPU-hours to fill"
-        + (f"; {len(priced)} (env, arch) priced from the wall times of trained cells" if priced else "") + ")"
+        + (f"; {len(priced)} (env, arch) priced from the wall times of trained cells or, where none is, "
+           "a stopped run's pace" if priced else "") + ")"
         + (f", broken {counts['broken']} (listed at the end)" if broken else ""))
     for c in dict.fromkeys(t for m in missing for t in m.trains):   # stopped runs: priced for what is left
         done, refused = (0.0, None) if trained(c) else stopped_run(artifacts, c, profile)

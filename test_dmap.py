@@ -1859,6 +1859,16 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
         meta.write_text(json.dumps(json.loads(meta.read_text()) | {"wall_s": wall_s}))
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "smoke") == {("hopper", "simple"): 200.0}
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "medium") == {}
+    # a kind with no trained cell is priced from a stopped run's own pace (10 ms a step) over the budget
+    cell = dmap.Cell("hopper", "dmap", 0.3, 0)
+    d = dmap.Artifacts(tmp_path).dir(cell)
+    d.mkdir(parents=True)
+    (d / "curve.csv").write_text(",".join(dmap.CURVE_COLUMNS) + "\n200000,2000,50000,200,500,0.3,0.1,1,-5"
+                                 "\n400000,4000,100000,400,500,0.3,0.1,1,-5\n")
+    torch.save({"config": dmap.TrainConfig.for_cell(cell, "medium").as_dict(), "run": {"step": 400_000}},
+               d / "checkpoint.pt")
+    assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "medium") == {("hopper", "dmap"): pytest.approx(10_000)}
+    assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "smoke") == {("hopper", "simple"): 200.0}   # not its profile
 
 
 def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
