@@ -3258,17 +3258,20 @@ def measured_train_s(artifacts, profile):
     """{(env, arch): seconds to train a cell of that kind, one thread, two trainers on a 2-core
     machine}: the median wall time of the cells of `profile` trained under artifacts (meta.json);
     for a kind with none trained yet, the median over its stopped runs of their own pace
-    (own_pace_s, at the precision and conv each runs with) times the budget's env steps."""
+    (own_pace_s) times the budget's env steps. Each is scaled to this machine's default precision
+    (as_if_default_precision): a bf16 DMAP cell's hours say little of an fp32 one's."""
     times, paced = {}, {}
     for d in artifacts.cell_dirs():
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
             cell = Artifacts.cell_at(d)
             meta = artifacts.meta(cell, profile)   # a pilot of another budget does not count
+            ran = artifacts.how_it_ran(cell).get("precision", "fp32")
             if meta is not None and meta["wall_s"] > 0:
-                times.setdefault((cell.env, cell.arch), []).append(float(meta["wall_s"]))
+                times.setdefault((cell.env, cell.arch), []).append(
+                    as_if_default_precision(cell, profile, float(meta["wall_s"]), ran))
             elif meta is None and stopped_run(artifacts, cell, profile)[0] > 0 and (pace := own_pace_s(d)):
-                paced.setdefault((cell.env, cell.arch), []).append(
-                    pace[0] * TrainConfig.for_cell(cell, profile).env_steps)
+                paced.setdefault((cell.env, cell.arch), []).append(as_if_default_precision(
+                    cell, profile, pace[0] * TrainConfig.for_cell(cell, profile).env_steps, ran))
     return {key: float(np.median(v)) for key, v in (paced | times).items()}
 
 
@@ -3287,11 +3290,24 @@ def _train_cpu_s(cell, profile, measured=None):
     if ARCH[cell.arch].phase2:
         cfg = TrainConfig.for_cell(cell, profile)
         return cfg.rma_rounds * cfg.rma_episodes * cfg.rma_max_steps * (EST_STEP_S + 0.003)
-    update_s = _update_s(cell.arch, cell.env)
-    if default_precision(cell.arch) == "bf16":
-        update_s /= ARCH[cell.arch].bf16_speedup
+    return _sac_model_s(cell, profile, default_precision(cell.arch))
+
+
+def _sac_model_s(cell, profile, precision):
+    """The cost model's seconds for a SAC cell whose encoder runs in `precision`."""
+    update_s = _update_s(cell.arch, cell.env) / (ARCH[cell.arch].bf16_speedup if precision == "bf16" else 1.0)
     b = budget(profile, cell.env)
     return b["env_steps"] * (EST_STEP_S + b["utd"] * update_s * EST_SHARED_CORES)
+
+
+def as_if_default_precision(cell, profile, seconds, precision):
+    """`seconds` a SAC cell took in `precision`, scaled by the cost model's ratio to what it would
+    take in this machine's default precision (DMAP: bf16 ~0.57x fp32 on Walker); as it is where
+    the two are the same, or for a cell not trained by SAC (RMA phase 2, DMAP-ne)."""
+    here = default_precision(cell.arch)
+    if precision == here or not ARCH[cell.arch].trainable or ARCH[cell.arch].phase2:
+        return seconds
+    return seconds * _sac_model_s(cell, profile, here) / _sac_model_s(cell, profile, precision)
 
 
 def stopped_run(artifacts, cell, profile):

@@ -1869,6 +1869,14 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
                d / "checkpoint.pt")
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "medium") == {("hopper", "dmap"): pytest.approx(10_000)}
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "smoke") == {("hopper", "simple"): 200.0}   # not its profile
+    # a cell trained in the precision this machine does not default to: scaled by the model's ratio
+    tcn, other = dmap.Cell("hopper", "tcn", 0.3, 0), "fp32" if dmap.default_precision("tcn") == "bf16" else "bf16"
+    _stand_in_cell(tmp_path, tcn, "smoke", precision=other)
+    meta = dmap.Artifacts(tmp_path).dir(tcn) / "meta.json"
+    meta.write_text(json.dumps(json.loads(meta.read_text()) | {"wall_s": 1000.0}))
+    ratio = dmap._sac_model_s(tcn, "smoke", dmap.default_precision("tcn")) / dmap._sac_model_s(tcn, "smoke", other)
+    assert ratio != pytest.approx(1.0)
+    assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "smoke")[("hopper", "tcn")] == pytest.approx(1000.0 * ratio)
 
 
 def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
