@@ -1915,7 +1915,8 @@ class TrainConfig:
                              choices=ATTENTIONS, default=DEFAULT_ATTENTION)
     precision: str = _option(f"Of the history encoders ({', '.join(archs_with('bf16'))}; batches of "
                              f"{BF16_MIN_BATCH} or more). Default: bf16 where "
-                             "the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32.", choices=PRECISIONS)
+                             "the hardware has it natively (AMX, AVX512-BF16, CUDA), else fp32; a stopped run "
+                             "goes on as it started unless this is given.", choices=PRECISIONS)
     conv: str = _option(f"How the history encoder's fp32 conv stack runs ({', '.join(ENCODER_ARCHS)}). Default: "
                         f"banded GEMMs for {', '.join(archs_with('banded'))} on a CPU without native "
                         "bf16, else conv1d (Conv1d).", choices=CONVS)
@@ -2069,8 +2070,11 @@ def run_meta(cfg, code, extra):
     import platform
     first, *resumes = code
     ran_on = [c["machine"] for c in code if c.get("machine")]   # a checkpoint may have moved between CPUs
+    hows = [{"from_env_step": c["env_step"], **{k: c[k] for k in HOW_IT_RUNS if k in c}} for c in code]
+    switches = [h for i, h in enumerate(hows) if i == 0 or {**h, "from_env_step": 0} != {**hows[i - 1], "from_env_step": 0}]
     return {"profile": cfg.profile, "git_commit": first["git_commit"], "dmap_py_modified": first["dmap_py_modified"],
             "dmap_py_sha256": first.get("dmap_py_sha256"), **({"resumes": resumes} if resumes else {}),
+            **({"how_it_ran": switches} if len(switches) > 1 else {}),   # train --precision/--conv mid-run
             **({"started_on": ran_on[0]} if any(m != machine() for m in ran_on) else {}),
             "host": platform.node(), "cpu": platform.processor() or platform.machine(), "machine": machine(),
             "versions": {"python": platform.python_version(), "torch": torch.__version__,
@@ -2247,7 +2251,8 @@ class Artifacts:
         """'done', 'resume', 'warm' or 'new' for training cfg's cell: 'resume' from checkpoint.pt,
         else 'warm' from warmstart.pt (no replay buffer). A stored config that differs is refused,
         but for a run in progress given a new budget (env steps only end the loop: stopping at the
-        old one and going on is the run the new budget makes, so nothing is trained twice)."""
+        old one and going on is the run the new budget makes, so nothing is trained twice) or asked
+        to compute in another precision or conv from here (HOW_IT_RUNS; Resumable records it)."""
         d = self.dir(cfg.cell)
         run = self.CHECKPOINT if (d / self.CHECKPOINT).exists() else self.WARMSTART
         for name, stored in ((self.CONFIG, d / self.CONFIG), (run, d / run)):
@@ -2256,7 +2261,7 @@ class Artifacts:
             saved = {"config": read_json(stored, "retrain the cell with --force")} if name == self.CONFIG \
                 else _torch_load(stored, peek=True, fix=self._fix(d, name))
             old, wanted = saved["config"], cfg.as_dict()
-            diff = config_diff(old, wanted)
+            diff = config_diff(old, wanted, ignore=HOW_IT_RUNS if name == run else ())
             if diff == ["env_steps"] and name == run and saved["run"]["step"] <= cfg.env_steps:
                 return "resume" if run == self.CHECKPOINT else "warm"
             if diff:
@@ -2611,16 +2616,37 @@ class Resumable:
                                                           f"{cfg.env_steps:,} env steps" if budget_from else "")
                 + (f"; from {Artifacts.WARMSTART}, without {', '.join(sorted(set(parts) - set(warm)))}: a warm start, "
                    "not the numbers of one uninterrupted run" if self.warm_started else ""))
+            self._how_switched(saved["config"], log)
             was = (self.state.code[-1].get("machine") if self.state.code else None) or machine()
             if was != machine():   # a checkpoint copied from another machine resumes, and says so
                 log(f"{d}: the checkpoint was written on {was['cpu_model']} ({was['torch_cpu_capability']}); "
                     f"from here it runs on {machine()['cpu_model']} ({machine()['torch_cpu_capability']}): "
                     "its numbers are no longer those of one uninterrupted run on either CPU")
         # the code and CPU that run from here: meta.json names the commit the run started at, and resumes
-        self.state.code.append({"env_step": self.state.step, **code_version(), "machine": machine(),
+        self.state.code.append({"env_step": self.state.step, **code_version(), "machine": machine(), **self.how(cfg),
                                 **({"env_steps_before": budget_from} if budget_from else {}),
                                 **({"warm_start": True} if self.warm_started else {})})
         self._clock = self._saved = time.perf_counter()
+
+    @staticmethod
+    def how(cfg):
+        """The HOW_IT_RUNS values of a run segment that uses them (an arch with a history encoder)."""
+        return {k: getattr(cfg, k) for k in HOW_IT_RUNS if ARCH[cfg.arch].encoder and applies(k, cfg.arch)}
+
+    def _how_switched(self, stored, log):
+        """A run asked to go on in another precision or conv (train --precision/--conv): said here;
+        the segments before it take the stored values they predate (no run could switch then)."""
+        now = self.how(self.cfg)
+        before = {k: stored.get(k, LEGACY_CONFIG[k]) for k in now}
+        changed = [k for k in now if now[k] != before[k]]
+        if not changed:
+            return
+        for segment in self.state.code:
+            for k, v in before.items():
+                segment.setdefault(k, v)
+        log(f"{self.d}: goes on in {', '.join(f'{k} {now[k]}' for k in changed)} from env step {self.state.step:,} "
+            f"(so far {', '.join(f'{k} {before[k]}' for k in changed)}), as asked: its numbers are no longer those "
+            "of one run in either")
 
     def __enter__(self):
         self._signals = _stop_signals()
@@ -2886,8 +2912,9 @@ def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
 def config_to_train(artifacts, cell, profile, device="cpu", force=False, log=print, **overrides):
     """The config `train` runs for cell: the profile's and the flags', with the precision and
     conv of the run the cell already holds where no flag sets them (HOW_IT_RUNS: a cell trained
-    or started on a machine with other defaults is done, or resumes, as it ran); --force takes
-    this machine's defaults."""
+    or started on a machine with other defaults is done, or resumes, as it ran; a flag makes a
+    stopped run go on in its value, e.g. fp32 on a machine without native bf16, and Resumable
+    records the switch); --force takes this machine's defaults."""
     given = {k: v for k, v in overrides.items() if v is not None}
     kept = {} if force else {k: v for k, v in artifacts.how_it_ran(cell).items() if k not in given}
     cfg = TrainConfig.for_cell(cell, profile, device, **kept | given)
@@ -2895,8 +2922,9 @@ def config_to_train(artifacts, cell, profile, device="cpu", force=False, log=pri
     changed = {k: getattr(cfg, k) for k in kept if getattr(cfg, k) != getattr(ours, k)}
     if changed and not Artifacts.files(artifacts.dir(cell)).meta.exists():   # a finished cell just is done
         log(f"{artifacts.dir(cell)}: goes on with {', '.join(f'{k} {v}' for k, v in changed.items())}, as its run "
-            f"started (this machine's default: {', '.join(str(getattr(ours, k)) for k in changed)}); --force "
-            "restarts it with the default")
+            f"started (this machine's default: {', '.join(str(getattr(ours, k)) for k in changed)}); "
+            f"{' '.join(f'--{k} {getattr(ours, k)}' for k in changed)} goes on in the default from here, "
+            "--force restarts it with the default")
     return cfg
 
 
@@ -3560,9 +3588,15 @@ def _trained_row(artifacts, cell, meta):
     cpu = (" then ".join(k for k, _ in itertools.groupby(f"{m['cpu_model']}, {m['torch_cpu_capability']}"
                                                        for m in ran_on)) if ran_on
            else "not recorded" + ("; native bf16" if how.get("precision") == "bf16" else ""))
+    switches = meta.get("how_it_ran", ())
+
+    def history(k):   # "fp32 then bf16 (from 720,000)" for a run that switched
+        parts = [f"{h[k]}" + (f" (from {h['from_env_step']:,})" if i else "") for i, h in enumerate(switches)
+                 if i == 0 or h.get(k) != switches[i - 1].get(k)]
+        return " then ".join(parts) if len(parts) > 1 else how.get(k)
     return {"state": "trained" + (f" ({ARCH[source.arch].label}'s weights)" if source != cell else ""),
             "profile": meta.get("profile"), "env_steps": meta["env_steps"], "updates": meta["updates"],
-            "wall_s": meta["wall_s"], "cpu": cpu, "precision": how.get("precision"), "conv": how.get("conv"),
+            "wall_s": meta["wall_s"], "cpu": cpu, "precision": history("precision"), "conv": history("conv"),
             "evaluated": _evaluated_on(artifacts, cell, meta["policy_sha256"])}
 
 

@@ -1334,6 +1334,45 @@ def test_a_run_keeps_its_precision_and_conv_on_a_machine_with_other_defaults(tmp
             dmap.config_to_train(artifacts, cell, "smoke", force=True).conv) == ("bf16", "conv1d")
 
 
+def test_a_stopped_run_goes_on_in_another_precision_when_asked_and_says_so(tmp_path, monkeypatch):
+    """`train --precision bf16` on a run stopped in fp32 (here: one given a longer budget; 50
+    updates in bf16, which an AVX2 CPU emulates) goes on in bf16 from its step, says so, and its
+    meta.json and `cells` row keep the history; without the flag it then goes on in bf16, as it
+    last ran. A finished cell still refuses another precision."""
+    class Stopped(Exception):
+        pass
+
+    def stop_before_the_save(self, *args, **kw):
+        raise Stopped
+    artifacts, cell, quiet = dmap.Artifacts(tmp_path), dmap.Cell("hopper", "dmap", 0.1, 0), lambda *_: None
+    real_finish = dmap.Resumable.finish
+    monkeypatch.setattr(dmap.Resumable, "finish", stop_before_the_save)
+    with pytest.raises(Stopped):
+        dmap.train(dmap.config_to_train(artifacts, cell, "smoke", precision="fp32"), tmp_path, progress=False, log=quiet)
+    conv = dmap.config_to_train(artifacts, cell, "smoke").conv
+    lines = []
+    with pytest.raises(Stopped):
+        dmap.train(dmap.config_to_train(artifacts, cell, "smoke", precision="bf16", env_steps=700, checkpoint_every=100),
+                   tmp_path, progress=False, log=lines.append)
+    assert any("goes on in precision bf16 from env step 600 (so far precision fp32), as asked" in line for line in lines)
+    monkeypatch.setattr(dmap.Resumable, "finish", real_finish)
+    cfg = dmap.config_to_train(artifacts, cell, "smoke", env_steps=800, log=quiet)
+    assert cfg.precision == "bf16"                                  # as it last ran
+    lines = []
+    d = dmap.train(cfg, tmp_path, progress=False, log=lines.append)
+    assert not any("goes on in" in line for line in lines)
+    meta = json.loads((d / "meta.json").read_text())
+    assert meta["how_it_ran"] == [{"from_env_step": 0, "precision": "fp32", "conv": conv},
+                                  {"from_env_step": 600, "precision": "bf16", "conv": conv}]
+    assert json.loads((d / "config.json").read_text())["precision"] == "bf16"
+    assert dmap.read_curve(d / "curve.csv")["env_step"][-1] == 800
+    row = next(r for r in dmap.cell_rows(artifacts) if r["cell"] == "hopper/dmap/sigma0.1/seed0")
+    assert (row["precision"], row["conv"]) == ("fp32 then bf16 (from 600)", conv)
+    with pytest.raises(dmap.DmapError, match=r"another config \(precision: stored 'bf16' != asked 'fp32'\)"):
+        dmap.train(dmap.config_to_train(artifacts, cell, "smoke", precision="fp32", env_steps=800), tmp_path,
+                   progress=False, log=quiet)
+
+
 def test_conv_is_part_of_the_cell_chosen_by_the_cpu_and_honoured_by_every_path(tmp_path, monkeypatch):
     monkeypatch.setattr(dmap, "native_bf16", lambda device_type="cpu": False)
     assert [dmap.default_conv(a) for a in ("tcn", "rma", "dmap")] == ["conv1d", "conv1d", "banded"]
