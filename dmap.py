@@ -2070,8 +2070,9 @@ def run_meta(cfg, code, extra):
     import platform
     first, *resumes = code
     ran_on = [c["machine"] for c in code if c.get("machine")]   # a checkpoint may have moved between CPUs
-    hows = [{"from_env_step": c["env_step"], **{k: c[k] for k in HOW_IT_RUNS if k in c}} for c in code]
-    switches = [h for i, h in enumerate(hows) if i == 0 or {**h, "from_env_step": 0} != {**hows[i - 1], "from_env_step": 0}]
+    how = [{k: c[k] for k in HOW_IT_RUNS if k in c} for c in code]   # per segment (Resumable.how)
+    switches = [{"from_env_step": c["env_step"], **h} for i, (c, h) in enumerate(zip(code, how))
+                if i == 0 or h != how[i - 1]]
     return {"profile": cfg.profile, "git_commit": first["git_commit"], "dmap_py_modified": first["dmap_py_modified"],
             "dmap_py_sha256": first.get("dmap_py_sha256"), **({"resumes": resumes} if resumes else {}),
             **({"how_it_ran": switches} if len(switches) > 1 else {}),   # train --precision/--conv mid-run
@@ -2631,7 +2632,7 @@ class Resumable:
     @staticmethod
     def how(cfg):
         """The HOW_IT_RUNS values of a run segment that uses them (an arch with a history encoder)."""
-        return {k: getattr(cfg, k) for k in HOW_IT_RUNS if ARCH[cfg.arch].encoder and applies(k, cfg.arch)}
+        return {k: getattr(cfg, k) for k in HOW_IT_RUNS} if ARCH[cfg.arch].encoder else {}
 
     def _how_switched(self, stored, log):
         """A run asked to go on in another precision or conv (train --precision/--conv): said here;
