@@ -3288,20 +3288,40 @@ def measured_train_s(artifacts, profile):
     machine}: the median wall time of the cells of `profile` trained under artifacts (meta.json);
     for a kind with none trained yet, the median over its stopped runs of their own pace
     (own_pace_s) times the budget's env steps. Each is scaled to this machine's default precision
-    (as_if_default_precision): a bf16 DMAP cell's hours say little of an fp32 one's."""
+    (as_if_default_precision), a run that switched precision part by part (wall_s_per_precision):
+    a bf16 DMAP cell's hours say little of an fp32 one's. Only the archs that train (not dmap-ne)."""
     times, paced = {}, {}
     for d in artifacts.cell_dirs():
         with contextlib.suppress(OSError, ValueError, KeyError, TypeError, DmapError):
             cell = Artifacts.cell_at(d)
+            if not ARCH[cell.arch].trainable:   # dmap-ne: its DMAP cell is what trains
+                continue
             meta = artifacts.meta(cell, profile)   # a pilot of another budget does not count
             ran = artifacts.how_it_ran(cell).get("precision", "fp32")
             if meta is not None and meta["wall_s"] > 0:
+                split = wall_s_per_precision(d, meta, ran)
                 times.setdefault((cell.env, cell.arch), []).append(
-                    as_if_default_precision(cell, profile, float(meta["wall_s"]), ran))
+                    sum(as_if_default_precision(cell, profile, s, p) for p, s in split.items()))
             elif meta is None and stopped_run(artifacts, cell, profile)[0] > 0 and (pace := own_pace_s(d)):
                 paced.setdefault((cell.env, cell.arch), []).append(as_if_default_precision(
                     cell, profile, pace[0] * TrainConfig.for_cell(cell, profile).env_steps, ran))
     return {key: float(np.median(v)) for key, v in (paced | times).items()}
+
+
+def wall_s_per_precision(d, meta, ran):
+    """{precision: wall seconds} of the finished run in cell directory d: meta.json's wall_s, split
+    where `train --precision` switched it (how_it_ran) at its curve's wall clock, interpolated
+    between rows; all of it in `ran` for a run that never switched. Why: Walker DMAP seed 0 ran
+    1.59 M of its 2 M steps in fp32, so its hours counted as bf16 priced the next bf16 cell ~1.6x."""
+    switches = [s for s in meta.get("how_it_ran", ()) if "precision" in s]
+    if len(switches) < 2:
+        return {ran: float(meta["wall_s"])}
+    curve = read_curve(Artifacts.files(d).curve)
+    at = np.interp([s["from_env_step"] for s in switches[1:]], curve["env_step"], curve["wall_s"])
+    split = {}
+    for s, seconds in zip(switches, np.diff(np.concatenate([[0.0], at, [float(meta["wall_s"])]]))):
+        split[s["precision"]] = split.get(s["precision"], 0.0) + float(seconds)
+    return split
 
 
 def _update_s(arch, env_name):

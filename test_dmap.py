@@ -1916,6 +1916,21 @@ def test_measured_wall_times_price_the_missing_cells(tmp_path):
     ratio = dmap._sac_model_s(tcn, "smoke", dmap.default_precision("tcn")) / dmap._sac_model_s(tcn, "smoke", other)
     assert ratio != pytest.approx(1.0)
     assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "smoke")[("hopper", "tcn")] == pytest.approx(1000.0 * ratio)
+    # a run that switched to the default precision at step 600 (wall clock 300 s of its 1000, read
+    # off its curve between rows): only the first 300 s are scaled; dmap-ne (its eval files only) is no kind
+    (meta.parent / "curve.csv").write_text(",".join(dmap.CURVE_COLUMNS) + "\n400,200,100,4,5,0,1,1,-5"
+                                           "\n800,400,200,8,5,0,1,1,-5\n1000,1000,250,10,5,0,1,1,-5\n")
+    meta.write_text(json.dumps(json.loads(meta.read_text()) | {"env_steps": 1000, "how_it_ran": [
+        {"from_env_step": 0, "precision": other, "conv": "banded"},
+        {"from_env_step": 600, "precision": dmap.default_precision("tcn"), "conv": "banded"}]}))
+    assert dmap.wall_s_per_precision(meta.parent, json.loads(meta.read_text()), other) == {
+        other: pytest.approx(300.0), dmap.default_precision("tcn"): pytest.approx(700.0)}
+    _stand_in_cell(tmp_path, dmap.Cell("hopper", "dmap", 0.3, 1), "smoke")
+    meta = dmap.Artifacts(tmp_path).dir(dmap.Cell("hopper", "dmap", 0.3, 1)) / "meta.json"
+    meta.write_text(json.dumps(json.loads(meta.read_text()) | {"wall_s": 500.0}))
+    dmap.Artifacts(tmp_path).dir(dmap.Cell("hopper", "dmap-ne", 0.3, 1)).mkdir(parents=True)   # reads dmap's meta
+    assert dmap.measured_train_s(dmap.Artifacts(tmp_path), "smoke") == {
+        ("hopper", "simple"): 200.0, ("hopper", "tcn"): pytest.approx(300.0 * ratio + 700.0), ("hopper", "dmap"): 500.0}
 
 
 def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
