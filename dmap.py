@@ -3382,9 +3382,10 @@ def stopped_run(artifacts, cell, profile):
 
 def own_pace_s(d):
     """(wall seconds per env step, last env step) of the SAC run in cell directory d, over the
-    stretches between curve rows in which it updated throughout (the CPUs, precision and conv it
-    has run with; not the env-only steps up to learning_starts or a warm start's refill); None for
-    RMA phase 2 (its curve keeps no wall time) or before such a stretch."""
+    stretches between curve rows in which it updated throughout (the CPUs it has run on; not the
+    env-only steps up to learning_starts or a warm start's refill), since it last switched
+    precision or conv where it has a stretch since (it goes on as it runs now); None for RMA
+    phase 2 (its curve keeps no wall time) or before such a stretch."""
     try:
         curve = read_curve(Artifacts.files(d).curve)
     except DmapError:
@@ -3394,9 +3395,23 @@ def own_pace_s(d):
     dt, steps = np.diff(curve["wall_s"]), np.diff(curve["env_step"])
     updates = curve["updates"]
     updating = (updates[:-1] > 0) & (np.diff(updates) > 0) & (dt > 0) & (steps > 0)
+    if (since := updating & (curve["env_step"][:-1] >= last_switch_step(d))).any():
+        updating = since
     if not updating.any():
         return None
     return float(dt[updating].sum() / steps[updating].sum()), int(curve["env_step"][-1])
+
+
+def last_switch_step(d):
+    """The env step at which the stopped run in cell directory d last went on in another precision
+    or conv (train --precision/--conv; its checkpoint's segments), 0 where it never did. A segment
+    that predates these keys is no switch: a real one writes them into every segment."""
+    files = Artifacts.files(d)
+    with contextlib.suppress(DmapError, OSError, KeyError, TypeError):
+        code = _torch_load(files.checkpoint if files.checkpoint.exists() else files.warmstart, peek=True)["run"]["code"]
+        return max((b["env_step"] for a, b in itertools.pairwise(code)
+                    if any(k in a and k in b and a[k] != b[k] for k in HOW_IT_RUNS)), default=0)
+    return 0
 
 
 def own_pace_left_s(d, env_steps):

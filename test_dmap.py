@@ -1980,6 +1980,32 @@ def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
     assert "hopper/simple/sigma0.3/seed0 is priced from scratch: " in out.stdout and "another config" in out.stdout
 
 
+def test_a_stopped_run_that_switched_precision_is_paced_since_the_switch(tmp_path):
+    """10 ms a step to 400 k, 5 ms after `train --precision` switched it there: what is left goes
+    at 5 ms; a run that never switched (or whose first segment predates the keys) at the mean."""
+    cell = dmap.Cell("hopper", "dmap", 0.3, 0)
+    d = dmap.Artifacts(tmp_path).dir(cell)
+    d.mkdir(parents=True)
+    rows = [[200_000, 2000, 50_000], [400_000, 4000, 100_000], [600_000, 5000, 150_000]]
+    (d / "curve.csv").write_text("\n".join([",".join(dmap.CURVE_COLUMNS)] + [
+        ",".join(map(str, r + [r[0] // 1000, 500, 0.3, 0.1, 1, -5])) for r in rows]))
+
+    def checkpoint(*segments):
+        torch.save({"config": dmap.TrainConfig.for_cell(cell, "medium").as_dict(),
+                    "run": {"step": 600_000, "code": [{"env_step": step, **how} for step, how in segments]}},
+                   d / "checkpoint.pt")
+    fp32, bf16 = {"precision": "fp32", "conv": "banded"}, {"precision": "bf16", "conv": "banded"}
+    checkpoint((0, fp32), (400_000, bf16))
+    assert dmap.last_switch_step(d) == 400_000
+    assert dmap.own_pace_left_s(d, 1_000_000) == pytest.approx(400_000 * 0.005)
+    for segments in (((0, bf16), (400_000, bf16)), ((0, {}), (400_000, bf16))):
+        checkpoint(*segments)
+        assert dmap.last_switch_step(d) == 0
+        assert dmap.own_pace_left_s(d, 1_000_000) == pytest.approx(400_000 * 3000 / 400_000)
+    checkpoint((0, fp32), (600_000, bf16))   # switched, no stretch since: the pace so far
+    assert dmap.own_pace_left_s(d, 1_000_000) == pytest.approx(400_000 * 3000 / 400_000)
+
+
 def test_a_stopped_run_is_priced_as_it_goes_on_with_the_precision_it_started_with(tmp_path):
     """A run begun on a CPU with other defaults (precision: native bf16 or not) goes on as it ran
     (config_to_train), so reproduce prices what it has left, not the whole cell."""
