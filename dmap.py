@@ -4418,8 +4418,9 @@ def reproduce_grid(root, envs, archs, sigmas, seeds, profile, n_bodies=TESTSET_S
     for c in dict.fromkeys(t for m in missing for t in m.trains):   # stopped runs: priced for what is left
         done, refused = (0.0, None) if trained(c) else stopped_run(artifacts, c, profile)
         if done > 0:
-            how = "resumes from its checkpoint" if Artifacts.files(artifacts.dir(c)).checkpoint.exists() else \
-                Artifacts.GOES_ON_WARM
+            how = ("is training now (another process: --train waits for it)" if artifacts.training_now(c) else
+                   "resumes from its checkpoint" if Artifacts.files(artifacts.dir(c)).checkpoint.exists() else
+                   Artifacts.GOES_ON_WARM)
             log(f"  {c.label} {how}; its curve: {training_progress(artifacts.dir(c), TrainConfig.for_cell(c, profile))}; "
                 f"about {left(c) / 3600:.1f} h of a core left")
         elif refused:

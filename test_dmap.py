@@ -1972,6 +1972,11 @@ def test_a_stopped_run_is_priced_for_what_it_has_left_at_its_own_pace(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "hopper/simple/sigma0.3/seed0 resumes from its checkpoint; its curve: 400,000 of 1,000,000 env steps" \
         in out.stdout and "; about 1.7 h of a core left" in out.stdout
+    with artifacts.lock(cell, log=lambda *_: None):   # a trainer in another process holds it
+        out = run_cli(*args)
+    assert out.returncode == 0, out.stderr
+    assert "hopper/simple/sigma0.3/seed0 is training now (another process: --train waits for it); its curve: " \
+        "400,000 of 1,000,000" in out.stdout
     share, why = dmap.stopped_run(artifacts, cell, "paper")   # medium's UTD 0.25 is not paper's 0.1
     assert share == 0.0 and "another config" in why and "utd" in why
     out = run_cli(*args, "--profile", "paper")
