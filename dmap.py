@@ -20,6 +20,7 @@ import dataclasses
 import errno
 import functools
 import hashlib
+import inspect
 import io
 import itertools
 import json
@@ -4761,7 +4762,10 @@ def _embed(data, k=3):
     """k-D embedding: UMAP when umap-learn is installed, else PCA (said in the title)."""
     try:
         import umap
-        return umap.UMAP(n_components=k, random_state=0).fit_transform(data), "UMAP"
+        # umap-learn 0.6 warns that a later release changes its default layout: keep the 0.5.x one
+        # (our figures') where the option exists; with random_state it runs one thread anyway
+        legacy = {"compatibility_layout": True} if "compatibility_layout" in inspect.signature(umap.UMAP).parameters else {}
+        return umap.UMAP(n_components=k, random_state=0, n_jobs=1, **legacy).fit_transform(data), "UMAP"
     except ImportError:
         centred = data - data.mean(0)
         return centred @ np.linalg.svd(centred, full_matrices=False)[2][:k].T, "PCA"
