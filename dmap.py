@@ -4760,15 +4760,15 @@ def tangling(x, eps=None):
 
 def _embed(data, k=3):
     """k-D embedding: UMAP when umap-learn is installed, else PCA (said in the title)."""
-    try:
-        import umap
-        # umap-learn 0.6 warns that a later release changes its default layout: keep the 0.5.x one
-        # (our figures') where the option exists; with random_state it runs one thread anyway
-        legacy = {"compatibility_layout": True} if "compatibility_layout" in inspect.signature(umap.UMAP).parameters else {}
-        return umap.UMAP(n_components=k, random_state=0, n_jobs=1, **legacy).fit_transform(data), "UMAP"
+    try:   # `pip uninstall umap-learn` leaves numba's cache, a umap/ folder that imports empty
+        from umap import UMAP
     except ImportError:
         centred = data - data.mean(0)
         return centred @ np.linalg.svd(centred, full_matrices=False)[2][:k].T, "PCA"
+    # umap-learn 0.6 warns that a later release changes its default layout: keep the 0.5.x one
+    # (our figures') where the option exists; with random_state it runs one thread anyway
+    legacy = {"compatibility_layout": True} if "compatibility_layout" in inspect.signature(UMAP).parameters else {}
+    return UMAP(n_components=k, random_state=0, n_jobs=1, **legacy).fit_transform(data), "UMAP"
 
 
 def _windows_of(series, length=T):

@@ -4,6 +4,7 @@ import csv as csv_module
 import dataclasses
 import functools
 import hashlib
+import importlib.util
 import io
 import json
 import multiprocessing as mp
@@ -2462,6 +2463,19 @@ def test_every_figure_builds_from_a_smoke_grid(figure_grid):
     tangled = csv_module.DictReader(open(figure_grid / "figures" / "umap.csv"))   # smoke hoppers may fall
     assert tangled.fieldnames == ["test_body", "embedding", "observations_mean_Q", "actions_mean_Q", "attention_mean_Q"]
     assert len(q_rows := list(tangled)) <= 3 and all(float(r["attention_mean_Q"]) >= 0 for r in q_rows)
+
+
+def test_the_embedding_falls_back_to_pca_where_umap_learn_left_only_its_cache(tmp_path, monkeypatch):
+    """`pip uninstall umap-learn` leaves numba's __pycache__ in a umap/ folder: an empty namespace
+    package that imports, without UMAP in it."""
+    if importlib.util.find_spec("umap") is not None:
+        pytest.skip("umap-learn is installed here")
+    (tmp_path / "umap" / "__pycache__").mkdir(parents=True)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    x = np.random.default_rng(0).normal(size=(50, 5)) * [5, 3, 1, 1, 1]
+    embedded, method = dmap._embed(x)
+    assert method == "PCA" and embedded.shape == (50, 3)
+    assert np.var(embedded, axis=0)[0] > np.var(embedded, axis=0)[2]   # its first axis: the most variance
 
 
 def test_the_limb_sweep_draws_a_panel_per_training_sigma_and_names_a_missing_one(figure_grid, tmp_path):
