@@ -2065,15 +2065,23 @@ def machine():
             "torch_cpu_capability": torch.backends.cpu.get_cpu_capability()}
 
 
+def how_switches(code):
+    """[{"from_env_step", **HOW_IT_RUNS values}] of a run's segments (code_version() entries with
+    Resumable.how's values): the first, and each where train --precision/--conv changed a value.
+    A segment that predates these keys changes nothing: a real switch writes them into every
+    segment (Resumable._how_switched)."""
+    how = [{k: c[k] for k in HOW_IT_RUNS if k in c} for c in code]
+    return [{"from_env_step": c["env_step"], **h} for i, (c, h) in enumerate(zip(code, how))
+            if i == 0 or any(k in how[i - 1] and v != how[i - 1][k] for k, v in h.items())]
+
+
 def run_meta(cfg, code, extra):
     """Versions, commit, host and budget of a run (meta.json). code: code_version() at the start
     of each segment of the run, with its env step; a resumed run lists the later ones."""
     import platform
     first, *resumes = code
     ran_on = [c["machine"] for c in code if c.get("machine")]   # a checkpoint may have moved between CPUs
-    how = [{k: c[k] for k in HOW_IT_RUNS if k in c} for c in code]   # per segment (Resumable.how)
-    switches = [{"from_env_step": c["env_step"], **h} for i, (c, h) in enumerate(zip(code, how))
-                if i == 0 or h != how[i - 1]]
+    switches = how_switches(code)
     return {"profile": cfg.profile, "git_commit": first["git_commit"], "dmap_py_modified": first["dmap_py_modified"],
             "dmap_py_sha256": first.get("dmap_py_sha256"), **({"resumes": resumes} if resumes else {}),
             **({"how_it_ran": switches} if len(switches) > 1 else {}),   # train --precision/--conv mid-run
@@ -3405,13 +3413,12 @@ def own_pace_s(d):
 
 def last_switch_step(d):
     """The env step at which the stopped run in cell directory d last went on in another precision
-    or conv (train --precision/--conv; its checkpoint's segments), 0 where it never did. A segment
-    that predates these keys is no switch: a real one writes them into every segment."""
+    or conv (how_switches of its checkpoint's segments), 0 where it never did."""
     files = Artifacts.files(d)
     with contextlib.suppress(DmapError, OSError, KeyError, TypeError):
-        code = _torch_load(files.checkpoint if files.checkpoint.exists() else files.warmstart, peek=True)["run"]["code"]
-        return max((b["env_step"] for a, b in itertools.pairwise(code)
-                    if any(k in a and k in b and a[k] != b[k] for k in HOW_IT_RUNS)), default=0)
+        switches = how_switches(_torch_load(files.checkpoint if files.checkpoint.exists() else files.warmstart,
+                                            peek=True)["run"]["code"])
+        return switches[-1]["from_env_step"] if len(switches) > 1 else 0
     return 0
 
 

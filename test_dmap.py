@@ -2008,6 +2008,10 @@ def test_a_stopped_run_that_switched_precision_is_paced_since_the_switch(tmp_pat
         checkpoint(*segments)
         assert dmap.last_switch_step(d) == 0
         assert dmap.own_pace_left_s(d, 1_000_000) == pytest.approx(400_000 * 3000 / 400_000)
+    # the same rule writes meta.json's how_it_ran: a segment without the keys is no switch there either
+    assert dmap.how_switches([{"env_step": 0}, {"env_step": 400_000, **bf16}]) == [{"from_env_step": 0}]
+    assert dmap.how_switches([{"env_step": 0, **fp32}, {"env_step": 400_000, **bf16}]) == [
+        {"from_env_step": 0, **fp32}, {"from_env_step": 400_000, **bf16}]
     checkpoint((0, fp32), (600_000, bf16))   # switched, no stretch since: the pace so far
     assert dmap.own_pace_left_s(d, 1_000_000) == pytest.approx(400_000 * 3000 / 400_000)
 
