@@ -65,7 +65,7 @@ TESTSET_DIR = ROOT / "artifacts" / "testsets"
 TESTSET_ENTROPY = 0x444D41505F54455354534554535F3230  # "DMAP_TESTSETS_20"
 MORPH_STREAM = 1  # spawn key of an env's morphology RNG, apart from the stock joint-noise RNG
 # Budgets (the README's "Training, evaluation, the grid"): TrainConfig's fields that a profile
-# sets, each can be overridden by a flag of `train` (but the rma_ ones, phase 2's: rma cells only).
+# sets; `train` has a flag for each but the rma_ ones (phase 2's, rma cells only: set by the profile).
 PROFILES = {
     "smoke": {"env_steps": 600, "utd": 0.25, "learning_starts": 300, "num_envs": 2, "buffer_size": 4000,
               "log_every": 100, "checkpoint_every": 200,
@@ -108,18 +108,19 @@ class ArchSpec:
     encoder: bool = False       # reads H(t) through a TemporalConv: `precision` and `conv` apply
     # bf16 by default where `bench --what update` measured a gain (interleaved, quiet machine:
     # dmap 1.84x hopper, 2.02x ant; tcn 1.25x, 1.21x); bf16_speedup: what the cost model divides
-    # its update time by there
+    # its update time by there; bf16_target: the speed-up over fp32 that `bench` aims at
     bf16: bool = False
     bf16_speedup: float = 1.0
+    bf16_target: float = None
     banded: bool = False        # fp32 conv as banded GEMMs by default where bf16 is not native (default_conv)
     attention: bool = False     # has DMAP's K, whose computation is an option (ATTENTIONS)
     weights_of: str = None      # never trained: evaluated with this arch's weights (ablate: encoding zeroed)
     ablate: bool = False
     needs: str = None           # its training starts from this arch's cell of the same key
     phase2: bool = False        # trained by RMA's phase 2 (TrainConfig's rma_ fields), not by SAC
-    # seconds per gradient update (batch 256, one thread) on hopper and on ant (18 and 36 history
-    # channels), measured on this project's 2-core machine (`bench --what update`); other bodies
-    # are priced by their channel count in between (_update_s). Estimates only.
+    # seconds per gradient update (batch 256, one thread) on the UPDATE_S_BODIES, hopper and ant
+    # (18 and 36 history channels), measured on this project's 2-core machine (`bench --what
+    # update`); other bodies are priced by their channel count in between (_update_s). Estimates only.
     update_s: tuple = None
 
     def __post_init__(self):
@@ -131,14 +132,17 @@ class ArchSpec:
         return self.weights_of is None
 
 
+UPDATE_S_BODIES = ("hopper", "ant")   # where ArchSpec.update_s was measured
+
 # RMA's phase 2 fits its adapter on batches of rma_batch_size (32), below BF16_MIN_BATCH, so bf16
 # would change nothing there: it stays fp32. DMAP-ne is DMAP's actor with its encoding ablated.
 ARCH = {
     "simple": ArchSpec("Simple", "#7f7f7f", 5, update_s=(0.009, 0.011)),
     "oracle": ArchSpec("Oracle", "#1f77b4", 4, update_s=(0.010, 0.012)),
-    "tcn": ArchSpec("TCN", "#ff7f0e", 3, encoder=True, bf16=True, bf16_speedup=1.2, update_s=(0.012, 0.016)),
+    "tcn": ArchSpec("TCN", "#ff7f0e", 3, encoder=True, bf16=True, bf16_speedup=1.2, bf16_target=1.3,
+                    update_s=(0.012, 0.016)),
     "rma": ArchSpec("RMA", "#9467bd", 0, encoder=True, needs="oracle", phase2=True),
-    "dmap": ArchSpec("DMAP", "#2ca02c", 1, encoder=True, bf16=True, bf16_speedup=1.8, banded=True,
+    "dmap": ArchSpec("DMAP", "#2ca02c", 1, encoder=True, bf16=True, bf16_speedup=1.8, bf16_target=2.0, banded=True,
                      attention=True, update_s=(0.040, 0.080)),
     "dmap-ne": ArchSpec("DMAP-ne", "#98df8a", 2, weights_of="dmap", ablate=True),
 }
@@ -890,7 +894,7 @@ def testset_text(env_name, sigma, bodies, provenance):
 
 
 def make_testset(env_name, sigma):
-    """100 bodies from a stream keyed by (env, sigma) under TESTSET_ENTROPY (no training seed)."""
+    """TESTSET_SIZE bodies from a stream keyed by (env, sigma) under TESTSET_ENTROPY (no training seed)."""
     key = (ENV[env_name].key, SIGMAS_TEST.index(sigma))
     rng = np.random.default_rng(np.random.SeedSequence(TESTSET_ENTROPY, spawn_key=key))
     bodies = np.round(sample_morphology(env_name, sigma, rng, n=TESTSET_SIZE), 6).tolist()
@@ -1741,23 +1745,6 @@ class SAC:
                 "alpha": self.log_alpha.detach().exp()}, td
 
 
-def random_batch(env_name, batch_size, device="cpu", generator=None):
-    """A batch of the right shapes (benchmarks and tests; training samples the replay buffer)."""
-    n_s, n_a, n_p = ENV[env_name].dims
-    g = generator
-
-    def obs():
-        return {"state": torch.randn(batch_size, n_s, generator=g),
-                "prev_action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
-                "history": torch.randn(batch_size, n_s + n_a, T, generator=g),
-                "morphology": torch.rand(batch_size, n_p, generator=g) - 0.5}
-    batch = {"obs": obs(), "next_obs": obs(), "action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
-             "reward": torch.randn(batch_size, generator=g),
-             "done": (torch.rand(batch_size, generator=g) < 0.05).float()}
-    return {k: ({kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device))
-            for k, v in batch.items()}
-
-
 # =============================================================================================
 # 7. Cells and artifacts
 # Owns the cell key, the artifact layout, a cell's training config and the rules of
@@ -1888,7 +1875,8 @@ class TrainConfig:
     learning_starts: int = _option("Uniform random env steps before learning.", int)
     num_envs: int = _option("Env worker processes.", int)
     log_every: int = _option("Env steps between curve.csv rows.", int)
-    checkpoint_every: int = _option("Env steps between checkpoints (SAC runs: and every 15 min of wall time).", int)
+    checkpoint_every: int = _option(f"Env steps between checkpoints (SAC runs: and every {CHECKPOINT_WALL_S // 60} "
+                                    "min of wall time).", int)
     # replay, per body (EnvSpec): prioritised for all but ant
     buffer_size: int = _option("Replay capacity (transitions).", int)
     prioritized: bool = None
@@ -2879,11 +2867,11 @@ def train_rma(cfg, artifacts, d, status, device, threads, progress, log):
                                      **{f.name: None for f in dataclasses.fields(cfg) if f.name.startswith("rma_")})
     oracle_dir = artifacts.dir(cfg.cell.needs)
     if artifacts.trained(cfg.cell.needs, cfg.profile) is None:   # a trained one is used as it is
-        log(f"{d}: RMA phase 2 needs the Oracle cell {oracle_dir}: training it first")
+        log(f"{d}: RMA phase 2 needs the {ARCH[teacher].label} cell {oracle_dir}: training it first")
         train(oracle_cfg, artifacts.root, device, threads, False, progress, log)
     oracle, _ = load_policy(oracle_dir)
     oracle_sha = json.loads(Artifacts.files(oracle_dir).meta.read_text())["policy_sha256"]
-    actor = RMAActor(*ENV[cfg.env].dims, precision=cfg.precision, conv=cfg.conv)
+    actor = ARCH_NETS[cfg.arch][0](*ENV[cfg.env].dims, precision=cfg.precision, conv=cfg.conv)   # no critic: none learns
     actor.oracle.load_state_dict(oracle.state_dict())
     actor.to(device)
     opt = torch.optim.Adam(actor.adapter.parameters(), lr=cfg.rma_lr)
@@ -2964,13 +2952,13 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
 
 # --- Zero-shot evaluation ---------------------------------------------------------------------
 EVAL_BATCH = 50  # bodies per policy call, padded: a body's actions never depend on its batch-mates
+EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial joint noise)
 
 
 def body_chunks(n):
     """The slices of n bodies that evaluate_bodies runs at a time (EVAL_BATCH each); body i
     of a chunk keeps its index range(n)[chunk][i], its reset seed."""
     return [slice(i, min(i + EVAL_BATCH, n)) for i in range(0, n, EVAL_BATCH)]
-EVAL_SEED = 0    # test body i resets with seed EVAL_SEED + i (the stock initial joint noise)
 
 
 def com_xy(env):
@@ -3010,40 +2998,6 @@ class Tracer:
         return [{k: np.array(v) for k, v in tr.items()} for tr in self.traces]
 
 
-def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_BATCH,
-                    max_episode_steps=MAX_EPISODE_STEPS, trace=False, switch=None):
-    """One deterministic episode, a = tanh(mean), per body (body i resets with seed EVAL_SEED +
-    indices[i]); all bodies step together and share one policy call per step, padded to `batch`
-    rows. Returns {"returns", "lengths", "distances", "speeds"}: arrays over the bodies; a
-    distance (m) and speed (m/s) are the torso's at the end. With `trace`, also "traces" (Tracer).
-    `switch=(t, bodies2)`: body i becomes bodies2[i] at step t (set_morphology)."""
-    n = len(bodies)
-    if not 0 < n <= batch:
-        raise DmapError(f"evaluate_bodies takes 1..{batch} bodies, got {n}")
-    envs = [make_env(env_name, max_episode_steps=max_episode_steps) for _ in range(n)]
-    obs = [env.reset(seed=EVAL_SEED + int(i), options={"morphology": p})[0]
-           for env, p, i in zip(envs, bodies, indices)]
-    padded = {key: torch.zeros((batch,) + value.shape) for key, value in obs[0].items()}
-    padded["morphology"] = torch.zeros(batch, bodies.shape[1])
-    padded["morphology"][:n] = torch.as_tensor(bodies, dtype=torch.float32)
-    out = {"returns": np.zeros(n), "lengths": np.zeros(n, np.int64), "distances": np.zeros(n), "speeds": np.zeros(n)}
-    live = np.ones(n, bool)
-    tracer = Tracer(envs) if trace else None
-    try:
-        t = 0
-        while live.any():
-            if switch is not None and t == switch[0]:
-                _switch_bodies(envs, obs, live, switch[1][:n], padded["morphology"], tracer)
-            action, extra = _act_on_all(actor, padded, obs, ablate)
-            for i in np.flatnonzero(live):
-                live[i] = _step_body(envs[i], i, obs, action[i], extra, out, tracer)
-            t += 1
-    finally:
-        for env in envs:
-            env.close()
-    return out | ({"traces": tracer.result()} if tracer else {})
-
-
 def _switch_bodies(envs, obs, live, new_bodies, morphology, tracer):
     """evaluate_bodies' mid-episode switch: each live env takes its new body at once."""
     for i in np.flatnonzero(live):
@@ -3076,6 +3030,40 @@ def _step_body(env, i, obs, action, extra, out, tracer):
     if tracer:
         tracer.stepped(i, reward)
     return not (terminated or truncated)
+
+
+def evaluate_bodies(actor, env_name, bodies, indices, ablate=False, batch=EVAL_BATCH,
+                    max_episode_steps=MAX_EPISODE_STEPS, trace=False, switch=None):
+    """One deterministic episode, a = tanh(mean), per body (body i resets with seed EVAL_SEED +
+    indices[i]); all bodies step together and share one policy call per step, padded to `batch`
+    rows. Returns {"returns", "lengths", "distances", "speeds"}: arrays over the bodies; a
+    distance (m) and speed (m/s) are the torso's at the end. With `trace`, also "traces" (Tracer).
+    `switch=(t, bodies2)`: body i becomes bodies2[i] at step t (set_morphology)."""
+    n = len(bodies)
+    if not 0 < n <= batch:
+        raise DmapError(f"evaluate_bodies takes 1..{batch} bodies, got {n}")
+    envs = [make_env(env_name, max_episode_steps=max_episode_steps) for _ in range(n)]
+    obs = [env.reset(seed=EVAL_SEED + int(i), options={"morphology": p})[0]
+           for env, p, i in zip(envs, bodies, indices)]
+    padded = {key: torch.zeros((batch,) + value.shape) for key, value in obs[0].items()}
+    padded["morphology"] = torch.zeros(batch, bodies.shape[1])
+    padded["morphology"][:n] = torch.as_tensor(bodies, dtype=torch.float32)
+    out = {"returns": np.zeros(n), "lengths": np.zeros(n, np.int64), "distances": np.zeros(n), "speeds": np.zeros(n)}
+    live = np.ones(n, bool)
+    tracer = Tracer(envs) if trace else None
+    try:
+        t = 0
+        while live.any():
+            if switch is not None and t == switch[0]:
+                _switch_bodies(envs, obs, live, switch[1][:n], padded["morphology"], tracer)
+            action, extra = _act_on_all(actor, padded, obs, ablate)
+            for i in np.flatnonzero(live):
+                live[i] = _step_body(envs[i], i, obs, action[i], extra, out, tracer)
+            t += 1
+    finally:
+        for env in envs:
+            env.close()
+    return out | ({"traces": tracer.result()} if tracer else {})
 
 
 def trace_bodies(actor, env_name, bodies, max_steps, switch_bodies=None):
@@ -3290,6 +3278,123 @@ def _reevaluate(args):
 EST_STEP_S = 0.0012
 EST_SHARED_CORES = 1.7
 EST_EVAL_STEP_S = 0.0005     # batched evaluation, per env step
+# RMA phase 2, per student env step (acting through the adapter, and its share of the fits):
+# wall_s / env_steps of the nine medium σ 0.3 RMA cells (0.0044-0.0138 s), median
+EST_RMA_STEP_S = 0.009
+
+
+def wall_s_per_precision(d, meta, ran):
+    """{precision: wall seconds} of the finished run in cell directory d: meta.json's wall_s, split
+    where `train --precision` switched it (how_it_ran) at its curve's wall clock, interpolated
+    between rows; all of it in `ran` for a run that never switched. Why: Walker DMAP seed 0 ran
+    1.59 M of its 2 M steps in fp32, so its hours counted as bf16 priced the next bf16 cell ~1.6x."""
+    switches = [s for s in meta.get("how_it_ran", ()) if "precision" in s]
+    if len(switches) < 2:
+        return {ran: float(meta["wall_s"])}
+    curve = read_curve(Artifacts.files(d).curve)
+    at = np.interp([s["from_env_step"] for s in switches[1:]], curve["env_step"], curve["wall_s"])
+    split = {}
+    for s, seconds in zip(switches, np.diff(np.concatenate([[0.0], at, [float(meta["wall_s"])]]))):
+        split[s["precision"]] = split.get(s["precision"], 0.0) + float(seconds)
+    return split
+
+
+def _update_s(arch, env_name):
+    """Estimated seconds per update: the arch's times on the UPDATE_S_BODIES (ArchSpec.update_s),
+    interpolated by the body's history channels N_S + N_A (hopper 18, ant 36)."""
+    (lo_s, hi_s), (c_lo, c_hi, c) = ARCH[arch].update_s, (sum(ENV[e].dims[:2]) for e in (*UPDATE_S_BODIES, env_name))
+    return lo_s + (hi_s - lo_s) * (c - c_lo) / (c_hi - c_lo)
+
+
+def _sac_model_s(cell, profile, precision):
+    """The cost model's seconds for a SAC cell whose encoder runs in `precision`."""
+    update_s = _update_s(cell.arch, cell.env) / (ARCH[cell.arch].bf16_speedup if precision == "bf16" else 1.0)
+    b = budget(profile, cell.env)
+    return b["env_steps"] * (EST_STEP_S + b["utd"] * update_s * EST_SHARED_CORES)
+
+
+def _train_cpu_s(cell, profile, measured=None):
+    """CPU seconds to train one trainable cell (rma: phase 2 only; its Oracle is a cell): the
+    measured time of such cells where there is one (measured_train_s), else the cost model."""
+    if measured and (cell.env, cell.arch) in measured:
+        return measured[cell.env, cell.arch]
+    if ARCH[cell.arch].phase2:
+        cfg = TrainConfig.for_cell(cell, profile)
+        return cfg.rma_rounds * cfg.rma_episodes * cfg.rma_max_steps * EST_RMA_STEP_S
+    return _sac_model_s(cell, profile, default_precision(cell.arch))
+
+
+def as_if_default_precision(cell, profile, seconds, precision):
+    """`seconds` a SAC cell took in `precision`, scaled by the cost model's ratio to what it would
+    take in this machine's default precision (DMAP: bf16 ~0.57x fp32 on Walker); as it is where
+    the two are the same, or for a cell not trained by SAC (RMA phase 2, DMAP-ne)."""
+    here = default_precision(cell.arch)
+    if precision == here or not ARCH[cell.arch].trainable or ARCH[cell.arch].phase2:
+        return seconds
+    return seconds * _sac_model_s(cell, profile, here) / _sac_model_s(cell, profile, precision)
+
+
+def last_curve_row(d):
+    """The last row of the cell directory d's curve.csv; None for a curve being replaced, not yet
+    written or empty."""
+    try:
+        return read_curve(Artifacts.files(d).curve)[-1]
+    except (DmapError, IndexError):
+        return None
+
+
+def stopped_run(artifacts, cell, profile):
+    """The cell's checkpoint.pt (or warmstart.pt) as `train` under `profile` would take it:
+    (share, None) where it resumes, the share (0..1) of the training done being the last curve row
+    against the budget (SAC's env steps, RMA phase 2's rounds); (0, why) where it refuses it
+    (another config, e.g. a checkpoint of another profile: Artifacts.status); (0, None) without one."""
+    d, files = artifacts.dir(cell), Artifacts.files(artifacts.dir(cell))
+    if not (files.checkpoint.exists() or files.warmstart.exists()):
+        return 0.0, None
+    try:
+        cfg = config_to_train(artifacts, cell, profile, log=lambda *_: None)   # the precision it started with
+        if artifacts.status(cfg) not in ("resume", "warm"):
+            return 0.0, None
+    except DmapError as e:
+        return 0.0, str(e)
+    row = last_curve_row(d)
+    if row is None:
+        return 0.0, None
+    done = (row["round"] + 1) / cfg.rma_rounds if "round" in row.dtype.names else row["env_step"] / cfg.env_steps
+    return float(np.clip(done, 0.0, 1.0)), None
+
+
+def last_switch_step(d):
+    """The env step at which the stopped run in cell directory d last went on in another precision
+    or conv (how_switches of its checkpoint's segments), 0 where it never did."""
+    files = Artifacts.files(d)
+    with contextlib.suppress(DmapError, OSError, KeyError, TypeError):
+        switches = how_switches(_torch_load(files.checkpoint if files.checkpoint.exists() else files.warmstart,
+                                            peek=True)["run"]["code"])
+        return switches[-1]["from_env_step"] if len(switches) > 1 else 0
+    return 0
+
+
+def own_pace_s(d):
+    """(wall seconds per env step, last env step) of the SAC run in cell directory d, over the
+    stretches between curve rows in which it updated throughout (the CPUs it has run on; not the
+    env-only steps up to learning_starts or a warm start's refill), since it last switched
+    precision or conv where it has a stretch since (it goes on as it runs now); None for RMA
+    phase 2 (its curve keeps no wall time) or before such a stretch."""
+    try:
+        curve = read_curve(Artifacts.files(d).curve)
+    except DmapError:
+        return None
+    if "wall_s" not in curve.dtype.names or len(curve) < 2:
+        return None
+    dt, steps = np.diff(curve["wall_s"]), np.diff(curve["env_step"])
+    updates = curve["updates"]
+    updating = (updates[:-1] > 0) & (np.diff(updates) > 0) & (dt > 0) & (steps > 0)
+    if (since := updating & (curve["env_step"][:-1] >= last_switch_step(d))).any():
+        updating = since
+    if not updating.any():
+        return None
+    return float(dt[updating].sum() / steps[updating].sum()), int(curve["env_step"][-1])
 
 
 def measured_train_s(artifacts, profile):
@@ -3315,111 +3420,6 @@ def measured_train_s(artifacts, profile):
                 paced.setdefault((cell.env, cell.arch), []).append(as_if_default_precision(
                     cell, profile, pace[0] * TrainConfig.for_cell(cell, profile).env_steps, ran))
     return {key: float(np.median(v)) for key, v in (paced | times).items()}
-
-
-def wall_s_per_precision(d, meta, ran):
-    """{precision: wall seconds} of the finished run in cell directory d: meta.json's wall_s, split
-    where `train --precision` switched it (how_it_ran) at its curve's wall clock, interpolated
-    between rows; all of it in `ran` for a run that never switched. Why: Walker DMAP seed 0 ran
-    1.59 M of its 2 M steps in fp32, so its hours counted as bf16 priced the next bf16 cell ~1.6x."""
-    switches = [s for s in meta.get("how_it_ran", ()) if "precision" in s]
-    if len(switches) < 2:
-        return {ran: float(meta["wall_s"])}
-    curve = read_curve(Artifacts.files(d).curve)
-    at = np.interp([s["from_env_step"] for s in switches[1:]], curve["env_step"], curve["wall_s"])
-    split = {}
-    for s, seconds in zip(switches, np.diff(np.concatenate([[0.0], at, [float(meta["wall_s"])]]))):
-        split[s["precision"]] = split.get(s["precision"], 0.0) + float(seconds)
-    return split
-
-
-def _update_s(arch, env_name):
-    """Estimated seconds per update: the arch's measured hopper and ant times (ArchSpec.update_s),
-    interpolated by the body's history channels N_S + N_A (hopper 18, ant 36)."""
-    (hopper_s, ant_s), (c_h, c_a, c) = ARCH[arch].update_s, (sum(ENV[e].dims[:2]) for e in ("hopper", "ant", env_name))
-    return hopper_s + (ant_s - hopper_s) * (c - c_h) / (c_a - c_h)
-
-
-def _train_cpu_s(cell, profile, measured=None):
-    """CPU seconds to train one trainable cell (rma: phase 2 only; its Oracle is a cell): the
-    measured time of such cells where there is one (measured_train_s), else the cost model."""
-    if measured and (cell.env, cell.arch) in measured:
-        return measured[cell.env, cell.arch]
-    if ARCH[cell.arch].phase2:
-        cfg = TrainConfig.for_cell(cell, profile)
-        return cfg.rma_rounds * cfg.rma_episodes * cfg.rma_max_steps * (EST_STEP_S + 0.003)
-    return _sac_model_s(cell, profile, default_precision(cell.arch))
-
-
-def _sac_model_s(cell, profile, precision):
-    """The cost model's seconds for a SAC cell whose encoder runs in `precision`."""
-    update_s = _update_s(cell.arch, cell.env) / (ARCH[cell.arch].bf16_speedup if precision == "bf16" else 1.0)
-    b = budget(profile, cell.env)
-    return b["env_steps"] * (EST_STEP_S + b["utd"] * update_s * EST_SHARED_CORES)
-
-
-def as_if_default_precision(cell, profile, seconds, precision):
-    """`seconds` a SAC cell took in `precision`, scaled by the cost model's ratio to what it would
-    take in this machine's default precision (DMAP: bf16 ~0.57x fp32 on Walker); as it is where
-    the two are the same, or for a cell not trained by SAC (RMA phase 2, DMAP-ne)."""
-    here = default_precision(cell.arch)
-    if precision == here or not ARCH[cell.arch].trainable or ARCH[cell.arch].phase2:
-        return seconds
-    return seconds * _sac_model_s(cell, profile, here) / _sac_model_s(cell, profile, precision)
-
-
-def stopped_run(artifacts, cell, profile):
-    """The cell's checkpoint.pt (or warmstart.pt) as `train` under `profile` would take it:
-    (share, None) where it resumes, the share (0..1) of the training done being the last curve row
-    against the budget (SAC's env steps, RMA phase 2's rounds); (0, why) where it refuses it
-    (another config, e.g. a checkpoint of another profile: Artifacts.status); (0, None) without one."""
-    d, files = artifacts.dir(cell), Artifacts.files(artifacts.dir(cell))
-    if not (files.checkpoint.exists() or files.warmstart.exists()):
-        return 0.0, None
-    try:
-        cfg = config_to_train(artifacts, cell, profile, log=lambda *_: None)   # the precision it started with
-        if artifacts.status(cfg) not in ("resume", "warm"):
-            return 0.0, None
-    except DmapError as e:
-        return 0.0, str(e)
-    row = last_curve_row(d)
-    if row is None:
-        return 0.0, None
-    done = (row["round"] + 1) / cfg.rma_rounds if "round" in row.dtype.names else row["env_step"] / cfg.env_steps
-    return float(np.clip(done, 0.0, 1.0)), None
-
-
-def own_pace_s(d):
-    """(wall seconds per env step, last env step) of the SAC run in cell directory d, over the
-    stretches between curve rows in which it updated throughout (the CPUs it has run on; not the
-    env-only steps up to learning_starts or a warm start's refill), since it last switched
-    precision or conv where it has a stretch since (it goes on as it runs now); None for RMA
-    phase 2 (its curve keeps no wall time) or before such a stretch."""
-    try:
-        curve = read_curve(Artifacts.files(d).curve)
-    except DmapError:
-        return None
-    if "wall_s" not in curve.dtype.names or len(curve) < 2:
-        return None
-    dt, steps = np.diff(curve["wall_s"]), np.diff(curve["env_step"])
-    updates = curve["updates"]
-    updating = (updates[:-1] > 0) & (np.diff(updates) > 0) & (dt > 0) & (steps > 0)
-    if (since := updating & (curve["env_step"][:-1] >= last_switch_step(d))).any():
-        updating = since
-    if not updating.any():
-        return None
-    return float(dt[updating].sum() / steps[updating].sum()), int(curve["env_step"][-1])
-
-
-def last_switch_step(d):
-    """The env step at which the stopped run in cell directory d last went on in another precision
-    or conv (how_switches of its checkpoint's segments), 0 where it never did."""
-    files = Artifacts.files(d)
-    with contextlib.suppress(DmapError, OSError, KeyError, TypeError):
-        switches = how_switches(_torch_load(files.checkpoint if files.checkpoint.exists() else files.warmstart,
-                                            peek=True)["run"]["code"])
-        return switches[-1]["from_env_step"] if len(switches) > 1 else 0
-    return 0
 
 
 def own_pace_left_s(d, env_steps):
@@ -3580,15 +3580,6 @@ def start_ray(address):
 PROGRESS_EVERY_S = 600   # how often a grid logs the cells being trained (a DMAP cell takes hours)
 
 
-def last_curve_row(d):
-    """The last row of the cell directory d's curve.csv; None for a curve being replaced, not yet
-    written or empty."""
-    try:
-        return read_curve(Artifacts.files(d).curve)[-1]
-    except (DmapError, IndexError):
-        return None
-
-
 def training_progress(d, cfg):
     """A run's last curve row against its config, in words: SAC's env steps, return and speed, or
     RMA phase 2's round and student return; None before its first row."""
@@ -3605,22 +3596,17 @@ def training_progress(d, cfg):
 CELL_COLUMNS = ("cell", "state", "profile", "env_steps", "updates", "wall_s", "cpu", "precision", "conv", "evaluated")
 
 
-def cell_rows(artifacts):
-    """Every cell under artifacts, a dict of CELL_COLUMNS each: how it was trained (from its
-    meta.json; a run in progress or stopped: from the last row of its curve), and the test sets
-    and test σ it is evaluated on (by the policy it now holds). What a README's cost table and a
-    user's "how far is my grid" both read; None where a value does not apply."""
-    rows = []
-    for d in artifacts.cell_dirs():
-        row = dict.fromkeys(CELL_COLUMNS) | {"cell": d.relative_to(artifacts.root).as_posix()}
-        try:
-            cell = Artifacts.cell_at(d)
-        except DmapError as e:   # a stray folder is named, as verify names it
-            rows.append(row | {"state": f"broken: {e}"})
-            continue
-        meta = artifacts.meta(cell.source)
-        rows.append(row | (_trained_row(artifacts, cell, meta) if meta else _run_so_far(artifacts, cell)))
-    return rows
+def _evaluated_on(artifacts, cell, policy_sha256):
+    """The test sets and test σ of cell's eval files that count (intact, of the policy it holds):
+    "ours: 0.1, 0.3, 0.5, 0.7; paper (5 bodies): 0.3", or "no"."""
+    found = {}
+    for _, key in Artifacts.eval_files(artifacts.dir(cell)):
+        if key is not None and artifacts.evaluated(cell, *key, policy_sha256) is not None:
+            test_sigma, n, testset = key
+            found.setdefault((testset, n), []).append(test_sigma)
+    order = sorted(found, key=lambda k: (TESTSETS.index(k[0]), -k[1]))   # ours first, full sets first
+    return "; ".join(testset + ("" if n == TESTSET_SIZE else f" ({n} bodies)") + ": "
+                     + ", ".join(f"{t:g}" for t in sorted(found[testset, n])) for testset, n in order) or "no"
 
 
 def _trained_row(artifacts, cell, meta):
@@ -3680,6 +3666,24 @@ def _run_so_far(artifacts, cell):
     return values | {"state": f"stopped: {so_far}; its train command {how}" if so_far else "not trained"}
 
 
+def cell_rows(artifacts):
+    """Every cell under artifacts, a dict of CELL_COLUMNS each: how it was trained (from its
+    meta.json; a run in progress or stopped: from the last row of its curve), and the test sets
+    and test σ it is evaluated on (by the policy it now holds). What a README's cost table and a
+    user's "how far is my grid" both read; None where a value does not apply."""
+    rows = []
+    for d in artifacts.cell_dirs():
+        row = dict.fromkeys(CELL_COLUMNS) | {"cell": d.relative_to(artifacts.root).as_posix()}
+        try:
+            cell = Artifacts.cell_at(d)
+        except DmapError as e:   # a stray folder is named, as verify names it
+            rows.append(row | {"state": f"broken: {e}"})
+            continue
+        meta = artifacts.meta(cell.source)
+        rows.append(row | (_trained_row(artifacts, cell, meta) if meta else _run_so_far(artifacts, cell)))
+    return rows
+
+
 def render_cells(rows, fmt):
     """cell_rows() as CSV (numbers as numbers, wall_s in seconds) or as a Markdown table."""
     if fmt == "csv":
@@ -3696,19 +3700,6 @@ def render_cells(rows, fmt):
         return [r["cell"], r["state"], r["profile"] or "", steps, wall, r["cpu"] or "", how, r["evaluated"] or ""]
     return "\n".join(md_lines(["cell", "state", "profile", "env steps / updates", "wall time", "CPU",
                                "precision, conv", "evaluated"], [md(r) for r in rows])) + "\n"
-
-
-def _evaluated_on(artifacts, cell, policy_sha256):
-    """The test sets and test σ of cell's eval files that count (intact, of the policy it holds):
-    "ours: 0.1, 0.3, 0.5, 0.7; paper (5 bodies): 0.3", or "no"."""
-    found = {}
-    for _, key in Artifacts.eval_files(artifacts.dir(cell)):
-        if key is not None and artifacts.evaluated(cell, *key, policy_sha256) is not None:
-            test_sigma, n, testset = key
-            found.setdefault((testset, n), []).append(test_sigma)
-    order = sorted(found, key=lambda k: (TESTSETS.index(k[0]), -k[1]))   # ours first, full sets first
-    return "; ".join(testset + ("" if n == TESTSET_SIZE else f" ({n} bodies)") + ": "
-                     + ", ".join(f"{t:g}" for t in sorted(found[testset, n])) for testset, n in order) or "no"
 
 
 @contextlib.contextmanager
@@ -3904,35 +3895,6 @@ def paper_returns():
     return {(e, a, float(train), float(test)): dict(zip(data["seeds"][e][a][train], map(np.asarray, runs)))
             for e, archs in data["envs"].items() for a, trains in archs.items()
             for train, tests in trains.items() for test, runs in tests.items()}
-
-
-def body_geometry(xml_text):
-    """{link: (centre of mass relative to the torso's, mass, sorted shape sizes)} of a body's links
-    with mass as
-    PyBullet loads it: what two constructions of one body must share. (Shapes are read from the
-    visual data, which the MJCF importer builds from the same geoms: getCollisionShapeData
-    crashes on these links in pybullet 3.2.7.)"""
-    import pybullet as pb
-    client = pb.connect(pb.DIRECT)
-    try:
-        with _mjcf_file(xml_text) as path:
-            ids = pb.loadMJCF(path, physicsClientId=client)
-        links = {}
-        for body in ids:
-            shapes = pb.getVisualShapeData(body, physicsClientId=client)
-            parts = [(-1, pb.getBodyInfo(body, physicsClientId=client)[0].decode(),
-                      pb.getBasePositionAndOrientation(body, physicsClientId=client)[0])]
-            parts += [(j, pb.getJointInfo(body, j, physicsClientId=client)[12].decode(),
-                       pb.getLinkState(body, j, physicsClientId=client)[0])
-                      for j in range(pb.getNumJoints(body, physicsClientId=client))]
-            for j, name, com in parts:
-                mass = pb.getDynamicsInfo(body, j, physicsClientId=client)[0]
-                if mass > 0:   # the massless joint links of the importer carry no geometry
-                    links[name] = (np.array(com), mass, sorted(tuple(np.round(v[3], 6)) for v in shapes if v[1] == j))
-    finally:
-        pb.disconnect(client)
-    torso = links["torso"][0]
-    return {name: (com - torso, mass, dims) for name, (com, mass, dims) in links.items()}
 
 
 # =============================================================================================
@@ -4247,7 +4209,7 @@ def verdict_text(v):
     return f"{ENV[v['env']].label} σ = {v['sigma']}: paper {mark(v['paper'])}; {ours}: {v['agreement']}"
 
 
-VERDICT_COLUMNS = ("body", "σ", "table", "paper (p < 0.001)", "ours", "difference", "per body", "p", "seeds",
+VERDICT_COLUMNS = ("body", "σ", "table", f"paper (p < {P_BOLD:g})", "ours", "difference", "per body", "p", "seeds",
                    "m/s", "verdict", "direction")
 
 
@@ -4510,7 +4472,10 @@ def _trained(ctx, env_name, arch, sigma):
     for seed in ctx["seeds"]:
         cell = Cell(env_name, arch, sigma, seed)
         d = ctx["artifacts"].trained(cell, ctx["profile"])
-        (found.__setitem__(seed, d) if d is not None else missing.append(cell.label))
+        if d is not None:
+            found[seed] = d
+        else:
+            missing.append(cell.label)
     return found, missing
 
 
@@ -4684,7 +4649,7 @@ def fig_normalised(ctx):
     fig, panels = _env_sigma_panels(ctx)
     missing = []
     for ax, (e, sigma) in panels:
-        data, labels, clipped, dropped, n = [], [], 0, 0, 0
+        data, labels, colors, clipped, dropped, n = [], [], [], 0, 0, 0
         for split, tests in split_tests(sigma).items():
             for arch in ("dmap", "tcn"):
                 ratios = []
@@ -4698,10 +4663,11 @@ def fig_normalised(ctx):
                     clipped, n = clipped + int(((ratio < NORMALISED_CLIP[0]) | (ratio > NORMALISED_CLIP[1])).sum()), n + len(ratio)
                     data.append(np.clip(ratio, *NORMALISED_CLIP))
                     labels.append(f"{ARCH[arch].label}\n{split} (σ {', '.join(map(str, tests))})")
+                    colors.append(ARCH[arch].color)
         if data:
             parts = ax.violinplot(data, showmedians=True)
-            for body, label in zip(parts["bodies"], labels):
-                body.set_color(ARCH["dmap" if label.startswith("DMAP") else "tcn"].color)
+            for body, color in zip(parts["bodies"], colors):
+                body.set_color(color)
             ax.set_xticks(range(1, len(labels) + 1), labels, fontsize=6)
         say_if_empty(ax)
         ax.axhline(1.0, color="k", lw=0.6, ls="--")
@@ -4999,8 +4965,26 @@ FIGURES = tuple(FIGURE_FUNCS)
 
 # =============================================================================================
 # 14. Benchmarks
-# Owns `bench`'s measurements: ratios measured side by side in one run. Uses sections 1-10.
+# Owns `bench`'s measurements: ratios measured side by side in one run.
+# Uses sections 1-10.
 # =============================================================================================
+
+def random_batch(env_name, batch_size, device="cpu", generator=None):
+    """A batch of the right shapes (benchmarks and tests; training samples the replay buffer)."""
+    n_s, n_a, n_p = ENV[env_name].dims
+    g = generator
+
+    def obs():
+        return {"state": torch.randn(batch_size, n_s, generator=g),
+                "prev_action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
+                "history": torch.randn(batch_size, n_s + n_a, T, generator=g),
+                "morphology": torch.rand(batch_size, n_p, generator=g) - 0.5}
+    batch = {"obs": obs(), "next_obs": obs(), "action": torch.rand(batch_size, n_a, generator=g) * 2 - 1,
+             "reward": torch.randn(batch_size, generator=g),
+             "done": (torch.rand(batch_size, generator=g) < 0.05).float()}
+    return {k: ({kk: vv.to(device) for kk, vv in v.items()} if isinstance(v, dict) else v.to(device))
+            for k, v in batch.items()}
+
 
 def bench_env(steps=3000, block=500, n_resets=20):
     """Our env (history on) vs the stock env: step throughput and reset cost, side by side."""
@@ -5066,9 +5050,6 @@ def _interleaved(fns, rounds=9, min_seconds=0.3, warmup=2):
 def matmul_gflops(n=512):
     a, b = torch.randn(n, n), torch.randn(n, n)
     return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
-
-
-BF16_TARGETS = {"dmap": 2.0, "tcn": 1.3}   # the bf16 update speed-up over fp32 aimed at
 
 
 def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"), ("ant", "tcn"))):
@@ -5199,7 +5180,7 @@ def bench_update(envs=("ant", "hopper"), batch_size=256):
                 r = _interleaved({"fp32": lambda: sac.update(batch), "bf16": lambda: bf16.update(batch)})
                 lines.append(f"update {env_name:7s} {arch:7s} bf16 encoder: {r['bf16']:7.1f} updates/s = "
                              f"{r['bf16'] / r['fp32']:.2f}x fp32 ({r['fp32']:.1f}/s; interleaved rounds, "
-                             f"medians; target >= {BF16_TARGETS[arch]}x)")
+                             f"medians; target >= {ARCH[arch].bf16_target}x)")
     lines += bench_conv_fp32() + [bench_joint_controllers(), bench_mlp_bf16()]
     return lines + [bench_allocator(env_name, arch) for env_name, arch in (("hopper", "tcn"), ("hopper", "dmap"))]
 
@@ -5289,6 +5270,7 @@ def bench_grid_jobs(root):
 # =============================================================================================
 # 15. Command line
 # Owns the click commands; each one validates its input, then calls the sections above.
+# Uses sections 1-14.
 # =============================================================================================
 
 class Cli(click.Group):
@@ -5481,7 +5463,8 @@ def ablate(**kw):
 
     Example: python dmap.py ablate --env hopper --sigma 0.3 --seed 0
     """
-    _evaluate(arch="dmap-ne", **kw)
+    for arch in archs_with("ablate"):
+        _evaluate(arch=arch, **kw)
 
 
 @cli.command()
@@ -5724,7 +5707,8 @@ def describe(env_name):
         click.echo(f"{arch:7s} actor {n_params(actor):7d} params ({n_params(actor, True):7d} trainable), "
                    f"reads {', '.join(actor.inputs)}; twin critic {n_params(critic):7d} params, "
                    f"reads {', '.join(critic.inputs)} + action")
-    click.echo("dmap-ne: the dmap actor with every encoding e_j set to zero (no extra parameters)")
+    for arch in archs_with("ablate"):
+        click.echo(f"{arch}: the {ARCH[arch].weights_of} actor with every encoding e_j set to zero (no extra parameters)")
 
 
 if __name__ == "__main__":

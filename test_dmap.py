@@ -424,6 +424,35 @@ def test_testset_seed_stream_is_not_a_training_stream():
         assert round(float(dmap.sample_morphology("hopper", 0.1, rng)[0]), 6) not in first
 
 
+def body_geometry(xml_text):
+    """{link: (centre of mass relative to the torso's, mass, sorted shape sizes)} of a body's links
+    with mass, as PyBullet loads it: what two constructions of one body must share. (Shapes are
+    read from the visual data, which the MJCF importer builds from the same geoms:
+    getCollisionShapeData crashes on these links in pybullet 3.2.7.)"""
+    import pybullet as pb
+    client = pb.connect(pb.DIRECT)
+    try:
+        with dmap._mjcf_file(xml_text) as path:
+            ids = pb.loadMJCF(path, physicsClientId=client)
+        links = {}
+        for body in ids:
+            shapes = pb.getVisualShapeData(body, physicsClientId=client)
+            parts = [(-1, pb.getBodyInfo(body, physicsClientId=client)[0].decode(),
+                      pb.getBasePositionAndOrientation(body, physicsClientId=client)[0])]
+            parts += [(j, pb.getJointInfo(body, j, physicsClientId=client)[12].decode(),
+                       pb.getLinkState(body, j, physicsClientId=client)[0])
+                      for j in range(pb.getNumJoints(body, physicsClientId=client))]
+            for j, name, com in parts:
+                mass = pb.getDynamicsInfo(body, j, physicsClientId=client)[0]
+                if mass > 0:   # the massless joint links of the importer carry no geometry
+                    links[name] = (np.array(com), mass, sorted(tuple(np.round(v[3], 6)) for v in shapes if v[1] == j))
+    finally:
+        pb.disconnect(client)
+    torso = links["torso"][0]
+    return {name: (com - torso, mass, dims) for name, (com, mass, dims) in links.items()}
+
+
+
 @pytest.mark.parametrize("env_name", ENVS)
 def test_the_authors_bodies_are_ours_built_from_their_recovered_p(env_name):
     """A body of the authors' release (committed: artifacts/paper/mjcf) gives back its p, and our
@@ -434,7 +463,7 @@ def test_the_authors_bodies_are_ours_built_from_their_recovered_p(env_name):
     body = dmap.load_testset(env_name, 0.7, "paper")[0][0]
     np.testing.assert_allclose(p, body, atol=5e-7)
     assert spread < 1e-12 and np.abs(body).max() <= 0.7
-    theirs, ours = dmap.body_geometry(xml), dmap.body_geometry(dmap.perturbed_mjcf(env_name, body)[0])
+    theirs, ours = body_geometry(xml), body_geometry(dmap.perturbed_mjcf(env_name, body)[0])
     assert set(theirs) == set(ours)
     for link, (com, mass, shapes) in theirs.items():
         assert mass == pytest.approx(ours[link][1], rel=1e-5)
