@@ -452,7 +452,6 @@ def body_geometry(xml_text):
     return {name: (com - torso, mass, dims) for name, (com, mass, dims) in links.items()}
 
 
-
 @pytest.mark.parametrize("env_name", ENVS)
 def test_the_authors_bodies_are_ours_built_from_their_recovered_p(env_name):
     """A body of the authors' release (committed: artifacts/paper/mjcf) gives back its p, and our
