@@ -126,6 +126,8 @@ class ArchSpec:
     def __post_init__(self):
         if self.trainable and not self.phase2 and self.update_s is None:   # `reproduce` prices its cells
             raise ValueError(f"{self.label}: a SAC-trained arch needs update_s (bench --what update measures it)")
+        if self.bf16 and self.bf16_target is None:   # `bench --what update` reports against it
+            raise ValueError(f"{self.label}: a bf16 arch needs bf16_target, the update speed-up it aims at")
 
     @property
     def trainable(self):

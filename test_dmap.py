@@ -59,6 +59,23 @@ def run_here(*args):
 # 1. Constants and the records of the bodies and archs
 # ---------------------------------------------------------------------------------------------
 
+def test_the_file_reads_top_down_each_function_after_what_it_calls():
+    """The module docstring's promise, checked on the syntax tree: a top-level function or class
+    uses no top-level function or class defined below it, but for the pairs the docstring names."""
+    import ast
+    tree = ast.parse(Path(dmap.__file__).read_text())
+    line = {n.name: n.lineno for n in tree.body if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+    ahead = set()
+    for n in tree.body:
+        if isinstance(n, (ast.FunctionDef, ast.ClassDef)):
+            names = [x for x in ast.walk(n) if isinstance(x, ast.Name)]
+            local = {a.arg for x in ast.walk(n) if isinstance(x, ast.arguments)
+                     for a in x.posonlyargs + x.args + x.kwonlyargs + [x.vararg, x.kwarg] if a}
+            local |= {x.id for x in names if isinstance(x.ctx, ast.Store)}   # a parameter may share a name
+            ahead |= {(n.name, x.id) for x in names if x.id not in local and line.get(x.id, 0) > n.lineno}
+    assert ahead == {("Cell", "Point"), ("check_policy_file", "Artifacts"), ("train_rma", "train")}
+
+
 def test_every_body_and_arch_is_one_record_that_every_table_reads():
     keys = [spec.key for spec in dmap.ENV.values()]
     assert sorted(keys) == list(range(len(keys)))   # the test sets' streams: fixed, unique
@@ -84,6 +101,8 @@ def test_every_body_and_arch_is_one_record_that_every_table_reads():
         dmap.check_trainable("dmap-ne")
     with pytest.raises(ValueError, match="a SAC-trained arch needs update_s"):   # else `reproduce` could not price it
         dmap.ArchSpec("New", "#000000", 6)
+    with pytest.raises(ValueError, match="a bf16 arch needs bf16_target"):      # else `bench` has no target
+        dmap.ArchSpec("New", "#000000", 6, bf16=True, update_s=(0.01, 0.02))
 
 
 def test_a_new_body_is_one_record(monkeypatch):
