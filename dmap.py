@@ -1244,9 +1244,9 @@ class Rollout:
 # =============================================================================================
 # 5. Networks
 # Owns every actor and critic (paper §3, Appendix table "Parameters of SAC"), each arch's nets
-# (ARCH_NETS) and the encoders' precision and conv. Uses sections 1 and 3, and torch.
-# Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
+# (ARCH_NETS) and the encoders' precision and conv; uses sections 1 and 3, and torch.
 # =============================================================================================
+# Shapes: B batch, C = N_S + N_A history channels, T steps, G a group (joints, twin critics).
 
 LOG_STD_MIN, LOG_STD_MAX = -5.0, 2.0
 N_Z = 4          # morphology encoding size (Oracle, TCN, RMA)
@@ -1652,10 +1652,10 @@ def n_params(module, trainable_only=False):
 
 # =============================================================================================
 # 6. Soft Actor-Critic
-# Owns the SAC losses and one gradient update (the paper's Appendix, "Hyperparameters").
-# Uses sections 1, 3 and 5.
-# A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
+# Owns the SAC losses and one gradient update (the paper's Appendix, "Hyperparameters");
+# uses sections 1, 3 and 5.
 # =============================================================================================
+# A batch is {"obs": {...}, "action", "reward", "done", "next_obs": {...}} of tensors.
 
 def squashed_sample(mean, log_std):
     """a = tanh(u), u ~ N(mean, std), and log pi(a) with the tanh change of variables."""
@@ -1749,9 +1749,8 @@ class SAC:
 
 # =============================================================================================
 # 7. Cells and artifacts
-# Owns the cell key, the artifact layout, a cell's training config and the rules of
-# "done": trained with this config, intact, evaluated on which test set and body count.
-# Uses sections 1-3 and 5.
+# Owns the cell key, the artifact layout, a cell's training config and the rules of "done" (trained
+# with this config, intact, evaluated on which test set and body count); uses sections 1-3 and 5.
 # =============================================================================================
 
 @dataclasses.dataclass(frozen=True)
@@ -2947,9 +2946,8 @@ def train(cfg, root, device="auto", threads=1, force=False, progress=True, log=p
 
 # =============================================================================================
 # 9. Evaluation and statistics
-# Owns the zero-shot evaluator, the eval files and mean +- SEM / the paired t-test (paper
-# Appendix, "Performance summary"), and `verify`.
-# Uses sections 1-8.
+# Owns the zero-shot evaluator, the eval files, mean +- SEM and the paired t-test (paper Appendix,
+# "Performance summary"), and `verify`; uses sections 1-8.
 # =============================================================================================
 
 # --- Zero-shot evaluation ---------------------------------------------------------------------
@@ -3901,9 +3899,8 @@ def paper_returns():
 
 # =============================================================================================
 # 12. Tables
-# Owns the paper's values (its means ± SEM and bold marks, as data), every table of the paper as
-# Markdown, LaTeX and CSV, a cell without results shown missing, never invented; and
-# reproduce_grid, a grid filled then tabled (its report). Uses sections 1-11.
+# Owns the paper's values and bold marks (as data), every paper table as Markdown, LaTeX and CSV
+# (a cell without results shown missing), and reproduce_grid (a grid filled, then tabled); uses sections 1-11.
 # =============================================================================================
 
 # --- The paper's values: its tables' means ± SEM and its bold marks, as data -------------------
@@ -5054,23 +5051,26 @@ def matmul_gflops(n=512):
     return 2 * n ** 3 * _timed(lambda: a @ b) / 1e9
 
 
-def bench_conv_fp32(cases=(("hopper", "dmap"), ("ant", "dmap"), ("hopper", "tcn"), ("ant", "tcn"))):
-    """The fp32 history conv as Conv1d vs banded GEMMs, interleaved, on each path that runs it:
-    the SAC update (batch 256), acting (one sample per env worker), evaluation (EVAL_BATCH bodies)
-    and, for the TCN adapter, RMA phase 2's fit (forward + backward, batch rma_batch_size)."""
+def bench_conv_fp32(envs=UPDATE_S_BODIES):
+    """The fp32 history conv as Conv1d vs banded GEMMs, interleaved, for every encoder arch on each
+    path that runs it: its training step (SAC's update, batch 256; RMA phase 2's adapter fit, forward
+    + backward, batch rma_batch_size), acting (one sample per env worker) and evaluation (EVAL_BATCH)."""
     lines = []
-    for env_name, arch in cases:
-        sacs = {conv: SAC(arch, env_name, sac_hparams(), conv=conv) for conv in CONVS}
-        sacs["banded"].actor.load_state_dict(sacs["conv1d"].actor.state_dict())
-        batch = random_batch(env_name, TrainConfig.batch_size)
-        paths = {"update": {c: functools.partial(sac.update, batch) for c, sac in sacs.items()}}
+    for env_name, arch in itertools.product(envs, ENCODER_ARCHS):
+        if ARCH[arch].phase2:
+            actors = {conv: build_nets(arch, env_name, conv=conv)[0] for conv in CONVS}
+            history = random_batch(env_name, TrainConfig.rma_batch_size)["obs"]["history"]
+            paths = {"rma fit": {c: (lambda enc=actor.adapter: enc(history).sum().backward())
+                                 for c, actor in actors.items()}}
+        else:
+            sacs = {conv: SAC(arch, env_name, sac_hparams(), conv=conv) for conv in CONVS}
+            actors = {conv: sac.actor for conv, sac in sacs.items()}
+            batch = random_batch(env_name, TrainConfig.batch_size)
+            paths = {"update": {c: functools.partial(sac.update, batch) for c, sac in sacs.items()}}
+        actors["banded"].load_state_dict(actors["conv1d"].state_dict())
         for path, b in (("acting", PROFILES[DEFAULT_PROFILE]["num_envs"]), ("eval", EVAL_BATCH)):
             obs = random_batch(env_name, b)["obs"]
-            paths[path] = {c: functools.partial(torch.no_grad()(sac.actor), obs) for c, sac in sacs.items()}
-        if arch == "tcn":   # the RMA adapter is this encoder; phase 2 fits it on small batches
-            history = random_batch(env_name, TrainConfig.rma_batch_size)["obs"]["history"]
-            paths["rma fit"] = {c: (lambda enc=sac.actor.encoder: enc(history).sum().backward())
-                                for c, sac in sacs.items()}
+            paths[path] = {c: functools.partial(torch.no_grad()(actor), obs) for c, actor in actors.items()}
         for path, fns in paths.items():
             r = _interleaved(fns)
             lines.append(f"conv fp32 {env_name:7s} {arch:4s} {path:7s}: conv1d {r['conv1d']:8.1f}/s, banded "
